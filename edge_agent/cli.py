@@ -1,0 +1,115 @@
+"""The `edge-agent` command line (DESIGN §8).
+
+Exit codes: 0 success, 1 runtime failure, 2 bad usage/config/input, always with one line on
+stderr that names what is wrong. Commands that emit data take `--json`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import click
+
+from . import __version__
+from .config import ConfigError
+from .plugins import PluginHost, default_host
+
+
+class UsageFailure(click.ClickException):
+    """Bad usage, config or input: exit 2 with one clear line."""
+
+    exit_code = 2
+
+    def show(self, file: Any = None) -> None:
+        click.echo(f"edge-agent: error: {self.message}", err=True)
+
+
+class RuntimeFailure(click.ClickException):
+    """Something failed while running: exit 1 with one clear line."""
+
+    exit_code = 1
+
+    def show(self, file: Any = None) -> None:
+        click.echo(f"edge-agent: error: {self.message}", err=True)
+
+
+def fail_usage(message: str) -> NoReturn:
+    raise UsageFailure(message)
+
+
+def fail_runtime(message: str) -> NoReturn:
+    raise RuntimeFailure(message)
+
+
+_host: PluginHost | None = None
+
+
+def get_host() -> PluginHost:
+    """The plugin host, loaded once per process (tests may replace it with `set_host`)."""
+    global _host
+    if _host is None:
+        _host = default_host()
+    return _host
+
+
+def set_host(host: PluginHost | None) -> None:
+    global _host
+    _host = host
+
+
+def emit_json(doc: Any) -> None:
+    click.echo(json.dumps(doc, indent=2, default=str))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="edge-agent")
+@click.option("--log-level", default="WARNING", show_default=True,
+              type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
+def cli(log_level: str) -> None:
+    """Headless recording agent for Reach-to-Grasp workstations."""
+    logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
+def plugins(as_json: bool) -> None:
+    """List every plugin: name, kind, origin, availability and error."""
+    rows = get_host().listing()
+    if as_json:
+        emit_json([{k: r[k] for k in ("name", "kind", "origin", "available", "error", "version")}
+                   for r in rows])
+        return
+    for r in rows:
+        state = "ok" if r["available"] else f"UNAVAILABLE: {r['error']}"
+        click.echo(f"{r['kind'] or '-':10} {r['name']:20} {r['origin']:14} {state}")
+
+
+def _add_commands(group: click.Group) -> None:
+    """Core commands live in their own modules; plugins add theirs through a hook."""
+    from . import cli_record  # noqa: F401  (registers demo, record, process, sessions, export)
+
+    # -- further core command modules register here ----------------------------------------
+    host = get_host()
+    host.hook.register_commands(cli=group)
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        _add_commands(cli)
+    except ConfigError as exc:
+        click.echo(f"edge-agent: error: {exc}", err=True)
+        sys.exit(2)
+    try:
+        cli.main(args=argv, prog_name="edge-agent", standalone_mode=True)
+    except ConfigError as exc:  # raised outside a command's own handling
+        click.echo(f"edge-agent: error: {exc}", err=True)
+        sys.exit(2)
+
+
+def path_arg(value: str) -> Path:
+    return Path(value).expanduser()

@@ -1,0 +1,230 @@
+"""The TOML config (DESIGN §8), validated up front so a typo fails before any device opens.
+
+Every error is a `ConfigError` naming the file and the key; the CLI turns it into exit 2.
+Plugin tables are checked against the options that their provider declared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .kinematics import KinematicsParams
+from .plugins import KINDS, Option, PluginHost
+
+
+class ConfigError(Exception):
+    """Bad config: the message names the file and the key and is shown as is."""
+
+
+@dataclass
+class PluginChoice:
+    plugin: str
+    options: dict[str, Any]
+
+
+@dataclass
+class SessionSettings:
+    subject: str = "anonymous"
+    trials: int | None = None
+    trial_duration_s: float = 6.0
+    pre_roll_s: float = 1.0
+
+
+@dataclass
+class KioskSettings:
+    host: str = "127.0.0.1"
+    port: int = 8080
+    token: str | None = None
+
+
+@dataclass
+class Config:
+    path: Path | None
+    base_dir: Path
+    store_path: Path
+    source: PluginChoice
+    detector: PluginChoice
+    estimator: PluginChoice
+    triggers: list[PluginChoice] = field(default_factory=list)
+    trackers: list[PluginChoice] = field(default_factory=list)
+    kinematics: KinematicsParams = field(default_factory=KinematicsParams)
+    session: SessionSettings = field(default_factory=SessionSettings)
+    kiosk: KioskSettings = field(default_factory=KioskSettings)
+    log_level: str = "INFO"
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The config as stored with each session: the parsed TOML, paths resolved."""
+        return {**self.raw, "store": {"path": str(self.store_path)}}
+
+
+_TABLES = {"store", "source", "detector", "estimator", "kinematics", "session", "kiosk",
+           "log", "trigger", "tracker"}
+_DEFAULT_PLUGINS = {"source": "synthetic", "detector": "color-markers", "estimator": "marker-depth"}
+
+
+def load(path: Path, host: PluginHost) -> Config:
+    """Read and validate a config file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    return parse(raw, host, path=path, base_dir=path.resolve().parent)
+
+
+def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
+          base_dir: Path | None = None) -> Config:
+    where = str(path) if path else "config"
+    base_dir = base_dir or Path.cwd()
+    unknown = set(raw) - _TABLES
+    if unknown:
+        raise ConfigError(f"{where}: unknown table [{sorted(unknown)[0]}] "
+                          f"(known: {', '.join(sorted(_TABLES))})")
+
+    store = _table(raw, "store", where)
+    _check_keys(store, {"path": Option(str, "edge-agent.db")}, "store", where)
+    store_path = Path(store.get("path", "edge-agent.db")).expanduser()
+    if not store_path.is_absolute():
+        store_path = base_dir / store_path
+
+    choices = {kind: _plugin(raw, kind, host, where) for kind in ("source", "detector", "estimator")}
+    _check_pair(host, choices["detector"].plugin, choices["estimator"].plugin, where)
+    triggers = [_plugin_entry(t, "trigger", f"trigger[{i}]", host, where)
+                for i, t in enumerate(_array(raw, "trigger", where))]
+    trackers = [_plugin_entry(t, "tracker", f"tracker[{i}]", host, where)
+                for i, t in enumerate(_array(raw, "tracker", where))]
+
+    kin_raw = _table(raw, "kinematics", where)
+    _check_keys(kin_raw, _dataclass_options(KinematicsParams), "kinematics", where)
+    session_raw = _table(raw, "session", where)
+    session_opts = _dataclass_options(SessionSettings)
+    session_opts["trials"] = Option(int, None)
+    _check_keys(session_raw, session_opts, "session", where)
+    session = SessionSettings(**session_raw)
+    for key in ("trial_duration_s", "pre_roll_s"):
+        if getattr(session, key) < 0 or (key == "trial_duration_s" and session.trial_duration_s == 0):
+            raise ConfigError(f"{where}: [session] {key} must be positive")
+    if session.trials is not None and session.trials < 1:
+        raise ConfigError(f"{where}: [session] trials must be at least 1")
+    kiosk_raw = _table(raw, "kiosk", where)
+    kiosk_opts = _dataclass_options(KioskSettings)
+    kiosk_opts["token"] = Option(str, None)
+    _check_keys(kiosk_raw, kiosk_opts, "kiosk", where)
+    log_raw = _table(raw, "log", where)
+    _check_keys(log_raw, {"level": Option(str, "INFO")}, "log", where)
+    level = log_raw.get("level", "INFO").upper()
+    if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+        raise ConfigError(f"{where}: [log] level must be DEBUG, INFO, WARNING or ERROR")
+
+    return Config(
+        path=path, base_dir=base_dir, store_path=store_path,
+        source=choices["source"], detector=choices["detector"], estimator=choices["estimator"],
+        triggers=triggers, trackers=trackers,
+        kinematics=KinematicsParams(**kin_raw), session=session,
+        kiosk=KioskSettings(**kiosk_raw), log_level=level, raw=raw,
+    )
+
+
+def check_pair(host: PluginHost, detector: str, estimator: str) -> None:
+    """Raise ConfigError when `estimator` needs a feature that `detector` does not provide."""
+    _check_pair(host, detector, estimator, "config")
+
+
+def _check_pair(host: PluginHost, detector: str, estimator: str, where: str) -> None:
+    det, est = host.get("detector", detector), host.get("estimator", estimator)
+    missing = est.requires - det.provides
+    if missing:
+        raise ConfigError(
+            f"{where}: estimator {estimator!r} needs {', '.join(sorted(missing))}, which detector "
+            f"{detector!r} does not provide (it provides: {', '.join(sorted(det.provides)) or 'nothing'})")
+
+
+def _plugin(raw: dict, kind: str, host: PluginHost, where: str) -> PluginChoice:
+    table = _table(raw, kind, where)
+    if "plugin" not in table:
+        table = {"plugin": _DEFAULT_PLUGINS[kind], **table}
+    return _plugin_entry(table, kind, kind, host, where)
+
+
+def _plugin_entry(table: Any, kind: str, label: str, host: PluginHost, where: str) -> PluginChoice:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{label}] must be a table")
+    name = table.get("plugin")
+    if not isinstance(name, str):
+        raise ConfigError(f"{where}: [{label}] needs plugin = \"NAME\" "
+                          f"(available: {', '.join(host.names(kind)) or 'none'})")
+    if name not in host.providers[kind]:
+        raise ConfigError(f"{where}: [{label}] plugin: unknown {kind} {name!r} "
+                          f"(available: {', '.join(host.names(kind)) or 'none'})")
+    provider = host.get(kind, name)
+    options = {k: v for k, v in table.items() if k != "plugin"}
+    _check_keys(options, provider.options, label, where, plugin=name)
+    missing = [k for k, o in provider.options.items() if o.required and k not in options]
+    if missing:
+        raise ConfigError(f"{where}: [{label}] {missing[0]}: required by {kind} {name!r}")
+    return PluginChoice(name, options)
+
+
+def _check_keys(table: dict, schema: dict[str, Option], label: str, where: str,
+                plugin: str | None = None) -> None:
+    for key, value in table.items():
+        if key not in schema:
+            owner = f" for {plugin!r}" if plugin else ""
+            raise ConfigError(f"{where}: [{label}] unknown key {key!r}{owner} "
+                              f"(known: {', '.join(sorted(schema)) or 'none'})")
+        check_type(value, schema[key], f"{where}: [{label}] {key}")
+
+
+def check_type(value: Any, option: Option, label: str) -> None:
+    types = option.type if isinstance(option.type, tuple) else (option.type,)
+    if value is None and not option.required and option.default is None:
+        return
+    ok = any(_is(value, t) for t in types)
+    if not ok:
+        names = " or ".join(t.__name__ for t in types)
+        raise ConfigError(f"{label}: expected {names}, got {type(value).__name__} {value!r}")
+
+
+def _is(value: Any, t: type) -> bool:
+    if t is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if t is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, t)
+
+
+def _table(raw: dict, name: str, where: str) -> dict:
+    value = raw.get(name, {})
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: [{name}] must be a table, not {type(value).__name__}")
+    return dict(value)
+
+
+def _array(raw: dict, name: str, where: str) -> list:
+    value = raw.get(name, [])
+    if isinstance(value, dict):
+        raise ConfigError(f"{where}: {name} must be an array of tables: write [[{name}]]")
+    if not isinstance(value, list):
+        raise ConfigError(f"{where}: {name} must be an array of tables")
+    return value
+
+
+def _dataclass_options(cls: type) -> dict[str, Option]:
+    hints = {"float": float, "int": int, "str": str, "bool": bool}
+    out = {}
+    for f in dataclasses.fields(cls):
+        t = hints.get(str(f.type).split(" ")[0].split("|")[0].strip(), str)
+        out[f.name] = Option(t, f.default)
+    return out
+
+
+__all__ = ["Config", "ConfigError", "PluginChoice", "SessionSettings", "load", "parse", "check_pair",
+           "KINDS"]

@@ -1,0 +1,221 @@
+"""Grip aperture, transport speed and the per-trial RTG metrics (DESIGN §5).
+
+Positions are resampled onto a uniform grid at the median frame interval first: the
+Butterworth filter and the central difference assume uniform sampling, and a camera that
+dropped frames does not deliver it. Gaps up to `max_gap_s` are interpolated; longer gaps stay
+NaN and split the signal into segments that are filtered separately, so no value is invented
+across a long gap.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+
+@dataclass(frozen=True)
+class KinematicsParams:
+    wrist_cutoff_hz: float = 6.0
+    digit_cutoff_hz: float = 10.0
+    filter_order: int = 4
+    max_gap_s: float = 0.1
+    onset_speed_mm_s: float = 50.0
+    onset_hold_s: float = 0.05
+    sparc_cutoff_hz: float = 10.0
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@dataclass
+class Kinematics:
+    """Filtered signals on the uniform grid `t_s` (seconds, same origin as the input)."""
+
+    t_s: np.ndarray
+    wrist_mm: np.ndarray  # (N, 3)
+    thumb_mm: np.ndarray
+    index_mm: np.ndarray
+    aperture_mm: np.ndarray
+    wrist_speed_mm_s: np.ndarray
+
+
+def uniform_grid(t_s: np.ndarray) -> np.ndarray:
+    if len(t_s) < 2:
+        return np.asarray(t_s, dtype=float)
+    dt = float(np.median(np.diff(t_s)))
+    if dt <= 0:
+        raise ValueError("timestamps must increase")
+    n = int(round((t_s[-1] - t_s[0]) / dt)) + 1
+    return t_s[0] + dt * np.arange(n)
+
+
+def resample(t_s: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Linear interpolation of (N, D) `x` onto `grid`, NaN where the nearest valid samples
+    around a grid point are more than `max_gap_s` apart."""
+    x = np.asarray(x, dtype=float).reshape(len(t_s), -1)
+    out = np.full((len(grid), x.shape[1]), np.nan)
+    valid = np.all(np.isfinite(x), axis=1)
+    tv, xv = t_s[valid], x[valid]
+    if len(tv) == 0:
+        return out
+    idx = np.searchsorted(tv, grid)
+    lo = np.clip(idx - 1, 0, len(tv) - 1)
+    hi = np.clip(idx, 0, len(tv) - 1)
+    exact = np.isclose(tv[hi], grid, rtol=0, atol=1e-9) | np.isclose(tv[lo], grid, rtol=0, atol=1e-9)
+    inside = (grid >= tv[0] - 1e-9) & (grid <= tv[-1] + 1e-9)
+    span = tv[hi] - tv[lo]
+    ok = inside & (exact | (span <= max_gap_s + 1e-9))
+    for d in range(x.shape[1]):
+        out[ok, d] = np.interp(grid[ok], tv, xv[:, d])
+    return out
+
+
+def lowpass(x: np.ndarray, fs_hz: float, cutoff_hz: float, order: int) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of each finite run of (N, D) `x`."""
+    out = np.array(x, dtype=float)
+    if cutoff_hz <= 0 or cutoff_hz >= fs_hz / 2:
+        return out
+    sos = butter(order, cutoff_hz, fs=fs_hz, output="sos")
+    finite = np.all(np.isfinite(out), axis=1)
+    for start, stop in _runs(finite):
+        seg = out[start:stop]
+        padlen = min(3 * (2 * len(sos) + 1), len(seg) - 1)
+        if len(seg) > 2 * order:
+            out[start:stop] = sosfiltfilt(sos, seg, axis=0, padlen=padlen)
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.diff(np.concatenate([[0], mask.astype(int), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def compute(t_s: np.ndarray, thumb_mm: np.ndarray, index_mm: np.ndarray, wrist_mm: np.ndarray,
+            params: KinematicsParams = KinematicsParams()) -> Kinematics:
+    """Filtered positions, aperture and wrist speed from raw per-frame points (NaN = missing)."""
+    t_s = np.asarray(t_s, dtype=float)
+    grid = uniform_grid(t_s)
+    if len(grid) < 2:
+        empty = np.full((len(grid), 3), np.nan)
+        return Kinematics(grid, empty, empty, empty, np.full(len(grid), np.nan),
+                          np.full(len(grid), np.nan))
+    fs = 1.0 / (grid[1] - grid[0])
+    g = lambda x, fc: lowpass(resample(t_s, x, grid, params.max_gap_s), fs, fc, params.filter_order)
+    wrist = g(wrist_mm, params.wrist_cutoff_hz)
+    thumb = g(thumb_mm, params.digit_cutoff_hz)
+    index = g(index_mm, params.digit_cutoff_hz)
+    aperture = np.linalg.norm(thumb - index, axis=1)
+    speed = central_speed(wrist, grid[1] - grid[0])
+    return Kinematics(grid, wrist, thumb, index, aperture, speed)
+
+
+def central_speed(pos_mm: np.ndarray, dt_s: float) -> np.ndarray:
+    """Norm of the central difference; one-sided at the ends of each finite run."""
+    speed = np.full(len(pos_mm), np.nan)
+    finite = np.all(np.isfinite(pos_mm), axis=1)
+    for start, stop in _runs(finite):
+        if stop - start >= 2:
+            v = np.gradient(pos_mm[start:stop], dt_s, axis=0)
+            speed[start:stop] = np.linalg.norm(v, axis=1)
+    return speed
+
+
+def find_onset_offset(t_s: np.ndarray, speed: np.ndarray, go_s: float,
+                      params: KinematicsParams) -> tuple[int | None, int | None]:
+    """Onset: first sample after GO where speed stays above threshold for `onset_hold_s`;
+    offset: first later sample where it stays below for the same time."""
+    if len(t_s) < 2:
+        return None, None
+    dt = t_s[1] - t_s[0]
+    hold = max(1, int(math.ceil(params.onset_hold_s / dt - 1e-9)))
+    above = np.where(np.isfinite(speed), speed > params.onset_speed_mm_s, False)
+    below = np.where(np.isfinite(speed), speed < params.onset_speed_mm_s, False)
+    start = int(np.searchsorted(t_s, go_s))
+    onset = _first_sustained(above, start, hold)
+    if onset is None:
+        return None, None
+    return onset, _first_sustained(below, onset + 1, hold)
+
+
+def _first_sustained(mask: np.ndarray, start: int, hold: int) -> int | None:
+    run = 0
+    for i in range(start, len(mask)):
+        run = run + 1 if mask[i] else 0
+        if run >= hold:
+            return i - hold + 1
+    return None
+
+
+def trial_metrics(k: Kinematics, go_s: float, params: KinematicsParams = KinematicsParams()
+                  ) -> dict[str, float | None]:
+    """The per-trial metrics; a metric that cannot be computed is None, never a guess."""
+    names = ("reaction_time_s", "movement_time_s", "peak_speed_mm_s", "time_to_peak_speed_s",
+             "time_to_peak_speed_pct", "peak_aperture_mm", "time_to_peak_aperture_s",
+             "time_to_peak_aperture_pct", "deceleration_time_s", "path_length_mm",
+             "log_dimensionless_jerk", "sparc")
+    m: dict[str, float | None] = dict.fromkeys(names)
+    on, off = find_onset_offset(k.t_s, k.wrist_speed_mm_s, go_s, params)
+    if on is None:
+        return m
+    t = k.t_s
+    m["reaction_time_s"] = float(t[on] - go_s)
+    if off is None:
+        return m
+    mt = float(t[off] - t[on])
+    m["movement_time_s"] = mt
+    win = slice(on, off + 1)
+    speed = k.wrist_speed_mm_s[win]
+    if np.any(np.isfinite(speed)):
+        ip = int(np.nanargmax(speed))
+        m["peak_speed_mm_s"] = float(speed[ip])
+        m["time_to_peak_speed_s"] = float(t[on + ip] - t[on])
+        m["time_to_peak_speed_pct"] = 100.0 * m["time_to_peak_speed_s"] / mt if mt > 0 else None
+        m["deceleration_time_s"] = float(t[off] - t[on + ip])
+        m["log_dimensionless_jerk"] = log_dimensionless_jerk(speed, t[1] - t[0])
+        m["sparc"] = sparc(speed, 1.0 / (t[1] - t[0]), params.sparc_cutoff_hz)
+    ap = k.aperture_mm[win]
+    if np.any(np.isfinite(ap)):
+        ia = int(np.nanargmax(ap))
+        m["peak_aperture_mm"] = float(ap[ia])
+        m["time_to_peak_aperture_s"] = float(t[on + ia] - t[on])
+        m["time_to_peak_aperture_pct"] = 100.0 * m["time_to_peak_aperture_s"] / mt if mt > 0 else None
+    steps = np.linalg.norm(np.diff(k.wrist_mm[win], axis=0), axis=1)
+    if np.any(np.isfinite(steps)):
+        m["path_length_mm"] = float(np.nansum(steps))
+    return m
+
+
+def log_dimensionless_jerk(speed: np.ndarray, dt_s: float) -> float | None:
+    """Speed-based LDLJ (Balasubramanian et al. 2015): -ln((T³/v_peak²)·∫(d²v/dt²)² dt)."""
+    if np.any(~np.isfinite(speed)) or len(speed) < 5:
+        return None
+    duration = dt_s * (len(speed) - 1)
+    v_peak = float(np.max(speed))
+    jerk = np.gradient(np.gradient(speed, dt_s), dt_s)
+    integral = float(np.trapezoid(jerk**2, dx=dt_s))
+    if v_peak <= 0 or integral <= 0:
+        return None
+    return float(-math.log(duration**3 / v_peak**2 * integral))
+
+
+def sparc(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 10.0, amp_threshold: float = 0.05,
+          padlevel: int = 4) -> float | None:
+    """Spectral arc length (Balasubramanian et al. 2015) of a speed profile."""
+    if np.any(~np.isfinite(speed)) or len(speed) < 5:
+        return None
+    nfft = int(2 ** (math.ceil(math.log2(len(speed))) + padlevel))
+    freq = np.arange(nfft) * fs_hz / nfft
+    mag = np.abs(np.fft.fft(speed, nfft))
+    if mag.max() <= 0:
+        return None
+    keep = freq <= cutoff_hz
+    f, m = freq[keep], mag[keep] / mag.max()
+    above = np.flatnonzero(m >= amp_threshold)
+    if len(above) == 0:
+        return None
+    f, m = f[: above[-1] + 1], m[: above[-1] + 1]
+    df = np.diff(f) / (f[-1] - f[0]) if f[-1] > f[0] else np.zeros(len(f) - 1)
+    return float(-np.sum(np.sqrt(df**2 + np.diff(m) ** 2)))

@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop mocks that speak the real protocols; shipped, used by demo and tests."""
