@@ -1,0 +1,6 @@
+"""SQLite persistence (sqlite-utils), with migrations."""
+
+from .migrations import MIGRATIONS, applied, migrate
+from .store import Store, StoreError, Writer, connect
+
+__all__ = ["MIGRATIONS", "Store", "StoreError", "Writer", "applied", "connect", "migrate"]
