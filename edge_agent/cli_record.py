@@ -1,1 +1,256 @@
-"""Recording commands: demo, record, process, sessions, export (filled in by the core work)."""
+"""Recording commands: record, demo, process, sessions, export."""
+
+from __future__ import annotations
+
+import csv
+import signal
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from . import config as config_mod
+from . import kinematics as kin
+from .cli import cli, emit_json, fail_runtime, fail_usage, get_host
+from .config import Config, ConfigError
+from .export import session_export
+from .plugins import PluginUnavailable
+from .recorder import Recorder, RecorderError, TrialResult
+from .store import Store, StoreError
+from .types import CLINICAL_POINTS, PluginContext, PluginError, SourceEnded, canonical_name
+
+
+def _load_config(path: Path) -> Config:
+    try:
+        return config_mod.load(path, get_host())
+    except ConfigError as exc:
+        fail_usage(str(exc))
+
+
+def run_recorder(recorder: Recorder) -> list[TrialResult]:
+    """Run with SIGTERM/SIGINT ending the current trial cleanly and SIGUSR1 giving a GO cue."""
+    previous = {}
+    handlers = {signal.SIGTERM: lambda *_: recorder.request_stop(),
+                signal.SIGINT: lambda *_: recorder.request_stop(),
+                signal.SIGUSR1: lambda *_: recorder.cue_go()}
+    for sig, handler in handlers.items():
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        return recorder.run()
+    except (PluginError, PluginUnavailable) as exc:
+        fail_usage(str(exc))
+    except (RecorderError, StoreError) as exc:
+        fail_runtime(str(exc))
+    except OSError as exc:
+        fail_runtime(f"{exc}")
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@cli.command()
+@click.option("--config", "config_path", required=True, type=click.Path(path_type=Path),
+              help="TOML config (DESIGN §8).")
+def record(config_path: Path) -> None:
+    """Headless recording as configured. SIGTERM ends the current trial cleanly; SIGUSR1 cues GO."""
+    cfg = _load_config(config_path)
+    recorder = Recorder(cfg, get_host())
+    results = run_recorder(recorder)
+    _print_results(results)
+
+
+def _print_results(results: list[TrialResult], truth: list[dict] | None = None) -> None:
+    cols = ("reaction_time_s", "movement_time_s", "peak_speed_mm_s", "peak_aperture_mm")
+    click.echo(f"{'trial':>5} {'status':10} {'frames':>6} {'drop':>4} " +
+               " ".join(f"{c:>18}" for c in cols))
+    for i, r in enumerate(results):
+        vals = []
+        for c in cols:
+            v = r.metrics.get(c)
+            s = "-" if v is None else f"{v:.3f}"
+            if truth and i < len(truth) and truth[i].get(c) is not None and v is not None:
+                s += f" ({100 * (v - truth[i][c]) / truth[i][c]:+.1f}%)"
+            vals.append(f"{s:>18}")
+        click.echo(f"{r.index:>5} {r.status:10} {r.n_frames:>6} {r.n_dropped:>4} " + " ".join(vals))
+
+
+# -- demo -------------------------------------------------------------------------------------
+
+
+@cli.command()
+@click.option("--workdir", type=click.Path(path_type=Path), default=Path("edge-agent-demo"),
+              show_default=True, help="Where the database, videos and report go.")
+@click.option("--trials", type=click.IntRange(1, 50), default=5, show_default=True)
+@click.option("--detector", default="color-markers", show_default=True,
+              help="Detector plugin for the synthetic session.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON document.")
+def demo(workdir: Path, trials: int, detector: str, as_json: bool) -> None:
+    """One full synthetic session on the embedded default and a short summary."""
+    from .demo import run_demo
+
+    try:
+        report = run_demo(workdir, get_host(), trials=trials, detector=detector)
+    except ConfigError as exc:
+        fail_usage(str(exc))
+    except (RecorderError, StoreError, PluginError) as exc:
+        fail_runtime(str(exc))
+    if as_json:
+        emit_json({k: v for k, v in report.items() if k != "results"})
+        return
+    _print_results(report["results"], report["truth"])
+    click.echo(f"database: {report['db']}")
+    click.echo(f"report:   {report['report_dir']}")
+
+
+# -- process ----------------------------------------------------------------------------------
+
+
+@cli.command()
+@click.argument("video", type=click.Path(path_type=Path))
+@click.option("--detector", required=True)
+@click.option("--estimator", required=True)
+@click.option("--calibration", type=click.Path(path_type=Path),
+              help="Camera calibration JSON (DESIGN §8) for the estimator.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Trajectory CSV.")
+@click.option("--keypoints-out", type=click.Path(path_type=Path),
+              help="Also write frame,t_s,name,u_px,v_px,confidence.")
+def process(video: Path, detector: str, estimator: str, calibration: Path | None, out: Path,
+            keypoints_out: Path | None) -> None:
+    """Offline processing of a video into the trajectory CSV."""
+    if not video.exists():
+        fail_usage(f"{video}: no such file")
+    host = get_host()
+    raw: dict[str, Any] = {
+        "source": {"plugin": "file", "path": str(video.resolve())},
+        "detector": {"plugin": detector},
+        "estimator": {"plugin": estimator},
+    }
+    if calibration is not None:
+        if not calibration.exists():
+            fail_usage(f"{calibration}: no such calibration file")
+        est = host.providers["estimator"].get(estimator)
+        if est is not None and "calibration" not in est.options:
+            fail_usage(f"estimator {estimator!r} takes no calibration")
+        raw["estimator"]["calibration"] = str(calibration.resolve())
+    try:
+        cfg = config_mod.parse(raw, host, base_dir=Path.cwd())
+        ctx = PluginContext(config_dir=Path.cwd(), data_dir=out.parent)
+        source = host.get("source", "file").create(cfg.source.options, ctx)
+        det = host.get("detector", detector).create(cfg.detector.options, ctx)
+        est = host.get("estimator", estimator).create(cfg.estimator.options, ctx)
+        source.open()
+    except ConfigError as exc:
+        fail_usage(str(exc))
+    except (PluginError, PluginUnavailable) as exc:
+        fail_usage(str(exc))
+    rows, kp_rows = [], []
+    try:
+        while True:
+            try:
+                frame = source.read(5.0)
+            except SourceEnded:
+                break
+            if frame is None:
+                fail_runtime(f"{video}: no frame within 5 s")
+            kps = det.detect(frame)
+            pts = est.estimate(kps, frame)
+            t_s = frame.t_ns / 1e9
+            for k in kps.points.values():
+                kp_rows.append([frame.seq, f"{t_s:.6f}", canonical_name(k.name), f"{k.u_px:.3f}",
+                                f"{k.v_px:.3f}", f"{k.confidence:.4f}"])
+            by_name = {canonical_name(p.name): p for p in pts.points.values()}
+            rows.append((frame.seq, t_s, [by_name.get(n) for n in CLINICAL_POINTS]))
+    except PluginError as exc:
+        fail_runtime(str(exc))
+    finally:
+        source.close()
+    if not rows:
+        fail_usage(f"{video}: no frames could be read")
+    write_trajectory(out, rows, cfg.kinematics)
+    if keypoints_out is not None:
+        with open(keypoints_out, "w", newline="", encoding="ascii") as f:
+            w = csv.writer(f)
+            w.writerow(["frame", "t_s", "name", "u_px", "v_px", "confidence"])
+            w.writerows(kp_rows)
+    click.echo(f"{len(rows)} frames -> {out}", err=True)
+
+
+def write_trajectory(out: Path, rows: list, params: kin.KinematicsParams) -> None:
+    """Trajectory CSV (DESIGN §8): raw points per frame, filtered aperture and wrist speed."""
+    t_s = np.array([r[1] for r in rows])
+    arrays = {n: np.array([[p.x_mm, p.y_mm, p.z_mm] if p else [np.nan] * 3 for p in
+                           (r[2][i] for r in rows)]) for i, n in enumerate(CLINICAL_POINTS)}
+    k = kin.compute(t_s, arrays["thumb_tip"], arrays["index_tip"], arrays["wrist"], params)
+    aperture = _at(k.t_s, k.aperture_mm, t_s)
+    speed = _at(k.t_s, k.wrist_speed_mm_s, t_s)
+    header = ["frame", "t_s"] + [f"{n}_{a}_mm" for n in CLINICAL_POINTS for a in "xyz"] + \
+        ["aperture_mm", "wrist_speed_mm_s"]
+    fmt = lambda v: "" if v is None or not np.isfinite(v) else f"{v:.3f}"
+    with open(out, "w", newline="", encoding="ascii") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for i, (frame, t, _) in enumerate(rows):
+            pos = [fmt(arrays[n][i][a]) for n in CLINICAL_POINTS for a in range(3)]
+            w.writerow([frame, f"{t:.6f}"] + pos + [fmt(aperture[i]), fmt(speed[i])])
+
+
+def _at(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Values of a grid signal at times `t`; NaN where either neighbour is NaN."""
+    if len(grid) < 2:
+        return np.full(len(t), np.nan)
+    out = np.interp(t, grid, values)
+    idx = np.clip(np.searchsorted(grid, t), 1, len(grid) - 1)
+    bad = ~np.isfinite(values[idx]) | ~np.isfinite(values[idx - 1])
+    out[bad] = np.nan
+    return out
+
+
+# -- sessions / export ------------------------------------------------------------------------
+
+
+def _open_store(db: Path) -> Store:
+    if not db.exists():
+        fail_usage(f"{db}: no such database")
+    try:
+        return Store(db, create=False)
+    except StoreError as exc:
+        fail_usage(str(exc))
+
+
+@cli.command()
+@click.option("--db", required=True, type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True)
+def sessions(db: Path, as_json: bool) -> None:
+    """List sessions."""
+    with _open_store(db) as store:
+        rows = store.sessions()
+    if as_json:
+        emit_json([{k: r[k] for k in ("id", "subject", "started_utc", "n_trials")} for r in rows])
+        return
+    for r in rows:
+        click.echo(f"{r['id']:>4}  {r['started_utc']}  {r['subject']:12} {r['n_trials']} trials")
+
+
+@cli.command()
+@click.option("--db", required=True, type=click.Path(path_type=Path))
+@click.option("--session", "session_id", required=True, type=int)
+@click.option("--format", "fmt", default="json", show_default=True)
+@click.option("--out", required=True, type=click.Path(path_type=Path))
+def export(db: Path, session_id: int, fmt: str, out: Path) -> None:
+    """Export a session (json: the DESIGN §8 document)."""
+    host = get_host()
+    if fmt not in host.providers["exporter"]:
+        fail_usage(f"unknown export format {fmt!r} (available: {', '.join(host.names('exporter'))})")
+    with _open_store(db) as store:
+        try:
+            doc = session_export(store, session_id)
+        except StoreError as exc:
+            fail_usage(str(exc))
+    exporter = host.get("exporter", fmt).create({}, PluginContext(config_dir=Path.cwd(),
+                                                                  data_dir=out.parent))
+    try:
+        exporter.export(doc, out)
+    except OSError as exc:
+        fail_runtime(f"{out}: {exc}")
+    click.echo(f"session {session_id} -> {out}", err=True)

@@ -78,13 +78,8 @@ class Store:
     # -- recovery ------------------------------------------------------------------------
 
     def mark_unfinished_incomplete(self) -> int:
-        """Trials still `recording` belong to a process that died: they become `incomplete`,
-        keeping whatever frames were committed."""
         with self.db.conn:
-            cur = self.db.execute(
-                "update trials set status = 'incomplete', end_reason = coalesce(end_reason, "
-                "'recorder stopped before the trial finished') where status = 'recording'")
-        return cur.rowcount
+            return mark_unfinished_incomplete(self.db)
 
     # -- calibrations --------------------------------------------------------------------
 
@@ -311,6 +306,15 @@ class Writer:
 
 
 # -- the writes a recording makes, as functions the writer runs ------------------------------
+
+
+def mark_unfinished_incomplete(db: sqlite_utils.Database) -> int:
+    """Trials still `recording` belong to a process that died: they become `incomplete`,
+    keeping whatever frames were committed."""
+    cur = db.execute(
+        "update trials set status = 'incomplete', end_reason = coalesce(end_reason, "
+        "'recorder stopped before the trial finished') where status = 'recording'")
+    return cur.rowcount
 
 
 def create_session(db: sqlite_utils.Database, *, subject: str, config: dict[str, Any],

@@ -1,0 +1,480 @@
+"""The session/trial state machine (DESIGN §6).
+
+Threads: the source is read by its own capture thread, so a slow detector never makes the
+camera drop frames; trigger and tracker plugins call `emit_*` from their reader threads.
+Everything lands in one inbox that this recorder's loop consumes in arrival order, so the
+state machine itself is single-threaded. A trial spans `[go - pre_roll, go + duration]`:
+frames and tracker samples are kept in short ring buffers so the pre-roll exists when GO
+arrives. All writes go through the store's `Writer`.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import kinematics as kin
+from .config import Config
+from .plugins import PluginHost, Provider
+from .store import Writer
+from .store import store as st
+from .types import (CLINICAL_POINTS, ClockPair, DeviceLost, Event, Frame, PluginContext,
+                    SessionInfo, SourceEnded, TrackerSample, TrialInfo, canonical_name)
+from .video import VideoSink
+
+log = logging.getLogger(__name__)
+
+#: How long after a trial's end the recorder waits for late frames and samples.
+SETTLE_S = 0.4
+#: After this long past a trial's end without a later frame, it ends anyway (stalled source).
+STALL_S = 2.0
+
+
+@dataclass
+class TrialRecord:
+    """In-memory state of the trial being recorded."""
+
+    info: TrialInfo
+    end_t_ns: int
+    video: VideoSink
+    n_frames: int = 0
+    n_dropped: int = 0
+    t_ns: list[int] = field(default_factory=list)
+    points: dict[str, list[list[float]]] = field(
+        default_factory=lambda: {name: [] for name in CLINICAL_POINTS})
+    last_seq: int | None = None
+
+    def contains(self, t_ns: int) -> bool:
+        return self.info.start_t_ns <= t_ns <= self.end_t_ns
+
+
+@dataclass
+class TrialResult:
+    index: int
+    id: int
+    status: str
+    metrics: dict[str, float | None]
+    n_frames: int
+    n_dropped: int
+
+
+class Recorder:
+    """Runs one session: opens the configured plugins, records trials, stores everything."""
+
+    def __init__(self, config: Config, host: PluginHost, *, workdir: Path | None = None,
+                 go_schedule_ns: list[int] | None = None,
+                 source_factory: Callable[[PluginContext], Any] | None = None) -> None:
+        self.config = config
+        self.host = host
+        self.workdir = workdir or config.store_path.parent
+        self.go_schedule_ns = sorted(go_schedule_ns or [])
+        self._source_factory = source_factory
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop_requested = threading.Event()
+        self.results: list[TrialResult] = []
+        self.trial: TrialRecord | None = None
+        self._frames: collections.deque[Frame] = collections.deque()
+        self._samples: collections.deque[TrackerSample] = collections.deque()
+        self._late_samples = 0
+        self._last_finished: TrialRecord | None = None
+        self._latest_frame_t_ns = 0
+        self._source_ended = False
+        self._capture_thread: threading.Thread | None = None
+        self._triggers: list[Any] = []
+        self._trackers: list[Any] = []
+        self._log_once: set[str] = set()
+        s = config.session
+        self.pre_roll_ns = int(s.pre_roll_s * 1e9)
+        self.duration_ns = int(s.trial_duration_s * 1e9)
+
+    # -- public ------------------------------------------------------------------------------
+
+    def request_stop(self) -> None:
+        self.stop_requested.set()
+        self.inbox.put(("wake",))
+
+    def cue_go(self) -> None:
+        """Give a GO cue now: through a trigger box when one can send it, else directly."""
+        self.inbox.put(("cue",))
+
+    def run(self) -> list[TrialResult]:
+        cfg = self.config
+        self.writer = Writer(cfg.store_path)
+        self.writer.run(st.mark_unfinished_incomplete)
+        ctx = self._context()
+        providers = self._providers()
+        self.source = (self._source_factory(ctx) if self._source_factory
+                       else providers[0][1].create(cfg.source.options, ctx))
+        self.detector = self.host.get("detector", cfg.detector.plugin).create(cfg.detector.options, ctx)
+        self.estimator = self.host.get("estimator", cfg.estimator.plugin).create(cfg.estimator.options, ctx)
+        plugins = [{"name": p.name, "kind": p.kind, "version": p.version, "origin": p.origin}
+                   for _, p in providers]
+        self.session: SessionInfo = self.writer.run(lambda db: st.create_session(
+            db, subject=cfg.session.subject, config=cfg.snapshot(), plugins=plugins,
+            workdir=self.workdir))
+        self.video_dir = self.workdir / "videos" / f"session-{self.session.id}"
+        self.video_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            self._open_devices(ctx)
+            self._hook("session_started", session=self.session, config=cfg.snapshot())
+            self._start_capture()
+            self._loop()
+        finally:
+            self._shutdown()
+        return self.results
+
+    # -- set-up ------------------------------------------------------------------------------
+
+    def _providers(self) -> list[tuple[str, Provider]]:
+        cfg = self.config
+        out = [("source", self.host.get("source", cfg.source.plugin)),
+               ("detector", self.host.get("detector", cfg.detector.plugin)),
+               ("estimator", self.host.get("estimator", cfg.estimator.plugin))]
+        out += [("trigger", self.host.get("trigger", t.plugin)) for t in cfg.triggers]
+        out += [("tracker", self.host.get("tracker", t.plugin)) for t in cfg.trackers]
+        return out
+
+    def _context(self) -> PluginContext:
+        return PluginContext(
+            config_dir=self.config.base_dir, data_dir=self.workdir,
+            emit_event=lambda e: self.inbox.put(("event", e)),
+            emit_sample=lambda s: self.inbox.put(("sample", s)),
+            emit_clock_pair=lambda p: self.inbox.put(("pair", p)),
+            logger=logging.getLogger("edge_agent.plugin"))
+
+    def _open_devices(self, ctx: PluginContext) -> None:
+        for choice in self.config.triggers:
+            dev = self.host.get("trigger", choice.plugin).create(choice.options, ctx)
+            dev.start()
+            self._triggers.append(dev)
+        for choice in self.config.trackers:
+            dev = self.host.get("tracker", choice.plugin).create(choice.options, ctx)
+            dev.start()
+            self._trackers.append(dev)
+
+    def _start_capture(self) -> None:
+        self.source.open()
+        self._capture_thread = threading.Thread(target=self._capture, name="capture", daemon=True)
+        self._capture_thread.start()
+
+    def _capture(self) -> None:
+        """Read frames as fast as the source gives them; reconnect with backoff when lost."""
+        backoff_s = 0.5
+        while not self.stop_requested.is_set():
+            try:
+                frame = self.source.read(0.5)
+            except SourceEnded:
+                self.inbox.put(("ended",))
+                return
+            except DeviceLost as exc:
+                self.inbox.put(("event", Event("error", time.monotonic_ns(), source="source",
+                                               detail=f"source lost: {exc}")))
+                self._reopen_source(backoff_s)
+                continue
+            except Exception as exc:  # noqa: BLE001 - a source fault must not end the session
+                self.inbox.put(("event", Event("error", time.monotonic_ns(), source="source",
+                                               detail=f"source read failed: {exc}")))
+                self._reopen_source(backoff_s)
+                continue
+            if frame is not None:
+                self.inbox.put(("frame", frame))
+
+    def _reopen_source(self, backoff_s: float) -> None:
+        try:
+            self.source.close()
+        except Exception:  # noqa: BLE001
+            pass
+        while not self.stop_requested.wait(backoff_s):
+            try:
+                self.source.open()
+                log.warning("source reopened")
+                return
+            except Exception as exc:  # noqa: BLE001
+                log.warning("source still unavailable: %s", exc)
+                backoff_s = min(backoff_s * 2, 10.0)
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        want = self.config.session.trials
+        while True:
+            if self.writer.error:
+                raise RecorderError(self.writer.error)
+            try:
+                item = self.inbox.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._handle(item)
+            now = time.monotonic_ns()
+            self._run_schedule(now)
+            if self.trial is not None and self._trial_due(now):
+                self._finish("complete", self.trial.end_t_ns, None)
+            if want is not None and len(self.results) >= want and self.trial is None:
+                return
+            if self.stop_requested.is_set():
+                if self.trial is not None:
+                    self._store_event(Event("stop", now, source="host", detail="stop requested"))
+                    self._finish("complete", now, "stop requested")
+                return
+            if self._source_ended and self.trial is None:
+                return
+
+    def _handle(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "frame":
+            self._on_frame(item[1])
+        elif kind == "event":
+            self._on_event(item[1])
+        elif kind == "sample":
+            self._on_sample(item[1])
+        elif kind == "pair":
+            self._on_pair(item[1])
+        elif kind == "cue":
+            self._give_cue()
+        elif kind == "ended":
+            self._source_ended = True
+            if self.trial is not None:
+                end = min(self.trial.end_t_ns, self._latest_frame_t_ns)
+                self._finish("complete", end, "source ended")
+
+    def _run_schedule(self, now: int) -> None:
+        while self.go_schedule_ns and self.go_schedule_ns[0] <= now:
+            t = self.go_schedule_ns.pop(0)
+            self._on_event(Event("go", t, source="schedule"))
+
+    def _give_cue(self) -> None:
+        senders = [t for t in self._triggers if hasattr(t, "send_go")]
+        now = time.monotonic_ns()
+        if senders:
+            for dev in senders:
+                dev.send_go()
+            self._on_event(Event("cue", now, source="host", detail="GO sent to trigger box"))
+        else:
+            self._on_event(Event("go", now, source="host", detail="GO from the host"))
+
+    def _trial_due(self, now: int) -> bool:
+        assert self.trial is not None
+        end = self.trial.end_t_ns
+        settled = now > end + int(SETTLE_S * 1e9) and self._latest_frame_t_ns > end
+        return settled or now > end + int(STALL_S * 1e9)
+
+    # -- items -------------------------------------------------------------------------------
+
+    def _on_frame(self, frame: Frame) -> None:
+        self._latest_frame_t_ns = max(self._latest_frame_t_ns, frame.t_ns)
+        if self.trial is not None and self.trial.contains(frame.t_ns):
+            self._process(frame)
+        else:
+            self._frames.append(frame)
+            horizon = frame.t_ns - self.pre_roll_ns - int(0.1e9)
+            while self._frames and self._frames[0].t_ns < horizon:
+                self._frames.popleft()
+
+    def _on_event(self, event: Event) -> None:
+        if event.kind == "go" and self.trial is None and not self._enough_trials():
+            self._start_trial(event)
+            self._store_event(event)
+            return
+        self._store_event(event)
+        if event.kind == "error":
+            self._warn_once(event.detail or event.source, f"device fault: {event.detail}")
+            if self.trial is not None:
+                self._finish("aborted", max(event.t_ns, self.trial.info.start_t_ns),
+                             event.detail or "device fault")
+
+    def _on_sample(self, sample: TrackerSample) -> None:
+        trial = self.trial if self.trial is not None and self.trial.contains(sample.t_ns) else None
+        if trial is None and self._last_finished and self._last_finished.contains(sample.t_ns):
+            trial = self._last_finished
+            self._late_samples += 1
+        if trial is not None:
+            self.writer.insert("tracker_samples", _sample_row(trial.info.id, sample))
+            return
+        self._samples.append(sample)
+        horizon = sample.t_ns - self.pre_roll_ns - int(0.1e9)
+        while self._samples and self._samples[0].t_ns < horizon:
+            self._samples.popleft()
+
+    def _on_pair(self, pair: ClockPair) -> None:
+        self.writer.insert("clock_pairs", {
+            "session_id": self.session.id, "clock": pair.clock, "device_t": pair.device_t,
+            "host_t_ns": pair.host_t_ns, "kind": pair.kind, "rtt_ns": pair.rtt_ns})
+
+    def _store_event(self, event: Event) -> None:
+        trial_id = None
+        if self.trial is not None and self.trial.contains(event.t_ns):
+            trial_id = self.trial.info.id
+        self.writer.insert("events", {
+            "session_id": self.session.id, "trial_id": trial_id, "kind": event.kind,
+            "t_ns": event.t_ns, "seq": event.seq, "device_t_us": event.device_t_us,
+            "source": event.source, "detail": event.detail})
+
+    # -- trials ------------------------------------------------------------------------------
+
+    def _enough_trials(self) -> bool:
+        want = self.config.session.trials
+        return want is not None and len(self.results) >= want
+
+    def _start_trial(self, go: Event) -> None:
+        index = len(self.results) + 1
+        start = go.t_ns - self.pre_roll_ns
+        video_path = self.video_dir / f"trial-{index:03d}.avi"
+        ts_path = self.video_dir / f"trial-{index:03d}.timestamps.csv"
+        rel = lambda p: str(p.relative_to(self.config.store_path.parent)) \
+            if p.is_relative_to(self.config.store_path.parent) else str(p)
+        info = self.writer.run(lambda db: st.start_trial(
+            db, session_id=self.session.id, index=index, go_t_ns=go.t_ns, start_t_ns=start,
+            kinematics=self.config.kinematics.as_dict(), video_path=rel(video_path),
+            timestamps_path=rel(ts_path)))
+        fps = float(getattr(self.source, "fps", 0) or 30.0)
+        self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps))
+        self._hook("trial_started", trial=info)
+        self.writer.run(lambda db: db.execute(
+            "update events set trial_id = ? where session_id = ? and trial_id is null and "
+            "t_ns between ? and ?", [info.id, self.session.id, start, go.t_ns]))
+        for frame in [f for f in self._frames if self.trial.contains(f.t_ns)]:
+            self._process(frame)
+        self._frames.clear()
+        rows = [_sample_row(info.id, s) for s in self._samples if self.trial.contains(s.t_ns)]
+        self.writer.insert_many("tracker_samples", rows)
+        self._samples.clear()
+
+    def _process(self, frame: Frame) -> None:
+        trial = self.trial
+        assert trial is not None
+        index = trial.n_frames
+        dropped = 0
+        if trial.last_seq is not None and frame.seq > trial.last_seq + 1:
+            dropped = frame.seq - trial.last_seq - 1
+        trial.last_seq = frame.seq
+        trial.n_frames += 1
+        trial.n_dropped += dropped
+        tid = trial.info.id
+        self.writer.insert("frames", {"trial_id": tid, "frame_index": index, "seq": frame.seq,
+                                      "t_ns": frame.t_ns, "device_t_ns": frame.device_t_ns,
+                                      "dropped_before": dropped})
+        trial.video.write(frame.image, index, frame.t_ns)
+        kps = self.detector.detect(frame)
+        self.writer.insert_many("keypoints", [
+            {"trial_id": tid, "frame_index": index, "name": canonical_name(k.name),
+             "u_px": k.u_px, "v_px": k.v_px, "confidence": k.confidence, "radius_px": k.radius_px}
+            for k in kps.points.values()])
+        pts = self.estimator.estimate(kps, frame)
+        self.writer.insert_many("points3d", [
+            {"trial_id": tid, "frame_index": index, "name": canonical_name(p.name),
+             "x_mm": p.x_mm, "y_mm": p.y_mm, "z_mm": p.z_mm, "quality": p.quality}
+            for p in pts.points.values()])
+        by_name = {canonical_name(p.name): p for p in pts.points.values()}
+        trial.t_ns.append(frame.t_ns)
+        for name in CLINICAL_POINTS:
+            p = by_name.get(name)
+            trial.points[name].append([p.x_mm, p.y_mm, p.z_mm] if p else [np.nan] * 3)
+
+    def _finish(self, status: str, end_t_ns: int, reason: str | None) -> None:
+        trial = self.trial
+        assert trial is not None
+        self.trial = None
+        trial.end_t_ns = min(trial.end_t_ns, end_t_ns)
+        trial.video.close()
+        metrics: dict[str, float | None] = {}
+        if status == "complete":
+            metrics = trial_metrics(trial.t_ns, trial.points, trial.info.go_t_ns,
+                                    self.config.kinematics)
+        health = None
+        if hasattr(self.source, "health"):
+            try:
+                health = _asdict(self.source.health())
+            except Exception as exc:  # noqa: BLE001
+                health = {"error": str(exc)}
+        self.writer.run(lambda db: st.finish_trial(
+            db, trial_id=trial.info.id, status=status, end_t_ns=trial.end_t_ns,
+            n_frames=trial.n_frames, n_dropped=trial.n_dropped, metrics=metrics,
+            end_reason=reason, source_health=health))
+        trial.info.status, trial.info.end_t_ns = status, trial.end_t_ns
+        self._last_finished = trial
+        self.results.append(TrialResult(trial.info.index, trial.info.id, status, metrics,
+                                        trial.n_frames, trial.n_dropped))
+        log.info("trial %d %s: %d frames, %d dropped", trial.info.index, status, trial.n_frames,
+                 trial.n_dropped)
+        self._hook("trial_finished", trial=trial.info, metrics=metrics)
+
+    # -- teardown ----------------------------------------------------------------------------
+
+    def _shutdown(self) -> None:
+        self.stop_requested.set()
+        if self.trial is not None:
+            self._finish("aborted", time.monotonic_ns(), "recorder failed")
+        if self._capture_thread is not None:
+            self._capture_thread.join(timeout=5)
+        for dev in self._triggers + self._trackers:
+            try:
+                dev.close()
+            except Exception as exc:  # noqa: BLE001
+                log.warning("closing %s failed: %s", type(dev).__name__, exc)
+        for part in (getattr(self, "source", None),):
+            if part is not None:
+                try:
+                    part.close()
+                except Exception as exc:  # noqa: BLE001
+                    log.warning("closing the source failed: %s", exc)
+        if hasattr(self, "session"):
+            # Samples and pairs still in the inbox belong to the session: keep them.
+            while True:
+                try:
+                    item = self.inbox.get_nowait()
+                except queue.Empty:
+                    break
+                if item[0] in ("sample", "pair"):
+                    self._handle(item)
+            self.writer.run(lambda db: st.end_session(db, session_id=self.session.id,
+                                                      t_ns=time.monotonic_ns()))
+            self._hook("session_finished", session=self.session)
+        if self._late_samples:
+            log.info("%d tracker samples arrived after their trial ended", self._late_samples)
+        self.writer.close()
+
+    def _hook(self, name: str, **kwargs: Any) -> None:
+        try:
+            getattr(self.host.hook, name)(**kwargs)
+        except Exception as exc:  # noqa: BLE001 - a plugin's listener must not stop recording
+            log.warning("hook %s failed: %s", name, exc)
+
+    def _warn_once(self, key: str, message: str) -> None:
+        if key not in self._log_once:
+            self._log_once.add(key)
+            log.warning(message)
+
+
+class RecorderError(Exception):
+    """Recording cannot go on (e.g. the database cannot be written); committed data is safe."""
+
+
+def trial_metrics(t_ns: list[int], points: dict[str, list[list[float]]], go_t_ns: int,
+                  params: kin.KinematicsParams) -> dict[str, float | None]:
+    """Metrics of one trial from its per-frame clinical points; time origin is GO."""
+    if len(t_ns) < 4:
+        return {}
+    t_s = (np.asarray(t_ns, dtype=np.int64) - go_t_ns) / 1e9
+    k = kin.compute(t_s, np.asarray(points["thumb_tip"]), np.asarray(points["index_tip"]),
+                    np.asarray(points["wrist"]), params)
+    return kin.trial_metrics(k, 0.0, params)
+
+
+def _sample_row(trial_id: int, s: TrackerSample) -> dict[str, Any]:
+    return {"trial_id": trial_id, "sensor": s.sensor, "t_ns": s.t_ns, "frame": s.frame,
+            "x_mm": s.x_mm, "y_mm": s.y_mm, "z_mm": s.z_mm, "qw": s.qw, "qx": s.qx,
+            "qy": s.qy, "qz": s.qz, "quality": s.quality, "flags": s.flags}
+
+
+def _asdict(obj: Any) -> dict[str, Any]:
+    import dataclasses
+    return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(obj)

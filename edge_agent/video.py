@@ -1,0 +1,68 @@
+"""Trial video files: MJPG AVI plus a `frame,t_ns` CSV beside it (DESIGN §3).
+
+Encoding runs in its own thread (OpenCV releases the GIL) so the recorder's loop never waits
+for it. The CSV is flushed with every batch of frames so a killed process keeps the
+timestamps of every frame that reached the file.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class VideoSink:
+    def __init__(self, video_path: Path, timestamps_path: Path, fps: float) -> None:
+        self.video_path = Path(video_path)
+        self.timestamps_path = Path(timestamps_path)
+        self.fps = fps
+        self.error: str | None = None
+        self.n_written = 0
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=f"video-{self.video_path.stem}",
+                                        daemon=True)
+        self._thread.start()
+
+    def write(self, image: np.ndarray, frame_index: int, t_ns: int) -> None:
+        self._q.put((image, frame_index, t_ns))
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        writer = None
+        try:
+            with open(self.timestamps_path, "w", encoding="ascii", newline="") as csv:
+                csv.write("frame,t_ns\n")
+                while True:
+                    item = self._q.get()
+                    if item is None:
+                        break
+                    image, index, t_ns = item
+                    if writer is None:
+                        h, w = image.shape[:2]
+                        writer = cv2.VideoWriter(str(self.video_path),
+                                                 cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
+                        if not writer.isOpened():
+                            raise OSError(f"cannot write video {self.video_path}")
+                    writer.write(image)
+                    csv.write(f"{index},{t_ns}\n")
+                    self.n_written += 1
+                    if self._q.empty():
+                        csv.flush()
+        except OSError as exc:
+            self.error = str(exc)
+            log.error("video %s: %s", self.video_path, exc)
+            while self._q.get() is not None:  # keep draining so the recorder never blocks
+                pass
+        finally:
+            if writer is not None:
+                writer.release()
