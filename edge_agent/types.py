@@ -45,6 +45,9 @@ class Frame:
     device_t_ns: int | None = None  # device/driver timestamp, raw, when the source has one
     depth_mm: np.ndarray | None = None  # H×W uint16/float depth aligned to image, if any
     truth: dict[str, Any] | None = None  # ground truth from synthetic sources only
+    #: 3×3 intrinsic matrix K (px) of `image` when the source knows it (OAK device calibration);
+    #: estimators prefer a calibration file when they are given one.
+    intrinsics: np.ndarray | None = None
 
 
 @dataclass(slots=True)
