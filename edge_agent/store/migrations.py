@@ -34,10 +34,15 @@ def migrate(db: sqlite_utils.Database, upto: str | None = None) -> list[str]:
     ran = []
     for fn in MIGRATIONS:
         if fn.__name__ not in done:
-            with db.conn:  # one transaction: the migration and its record
+            db.execute("begin immediate")  # one transaction: the migration and its record
+            try:
                 fn(db)
                 db.execute(f"insert into {MIGRATIONS_TABLE} (name, applied_utc) values (?, ?)",
                            [fn.__name__, dt.datetime.now(dt.timezone.utc).isoformat()])
+            except BaseException:
+                db.execute("rollback")
+                raise
+            db.execute("commit")
             ran.append(fn.__name__)
         if upto is not None and fn.__name__ == upto:
             break

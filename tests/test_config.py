@@ -1,0 +1,90 @@
+import pytest
+
+from edge_agent import config as config_mod
+from edge_agent.config import ConfigError
+
+
+def write(tmp_path, text):
+    p = tmp_path / "agent.toml"
+    p.write_text(text)
+    return p
+
+
+BASE = """
+[store]
+path = "data/x.db"
+[source]
+plugin = "scripted"
+fps = 50
+[detector]
+plugin = "truth"
+[estimator]
+plugin = "truth"
+[session]
+subject = "P001"
+trials = 5
+"""
+
+
+def test_valid_config_resolves_paths_relative_to_its_folder(tmp_path, host):
+    cfg = config_mod.load(write(tmp_path, BASE), host)
+    assert cfg.store_path == tmp_path / "data" / "x.db"
+    assert cfg.source.options == {"fps": 50}
+    assert cfg.session.trials == 5 and cfg.session.pre_roll_s == 1.0
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("[bogus]\nx = 1\n", "unknown table [bogus]"),
+    ("[kiosk]\nprot = 1\n", "[kiosk] unknown key 'prot'"),
+    ("[kinematics]\nwrist_cutoff_hz = \"six\"\n", "[kinematics] wrist_cutoff_hz: expected float"),
+    ("[[tracker]]\nplugin = \"nope\"\n", "unknown tracker 'nope' (available: scripted-em)"),
+    ("[[tracker]]\nport = \"/dev/x\"\n", "[tracker[0]] needs plugin"),
+    ("[log]\nlevel = \"LOUD\"\n", "[log] level"),
+])
+def test_bad_configs_name_the_key(tmp_path, host, extra, message):
+    with pytest.raises(ConfigError) as err:
+        config_mod.load(write(tmp_path, BASE + extra), host)
+    assert message in str(err.value) and "agent.toml" in str(err.value)
+
+
+def test_unknown_plugin_option_lists_known_ones(tmp_path, host):
+    with pytest.raises(ConfigError, match=r"\[source\] unknown key 'fsp' for 'scripted' \(known: drop_seqs, fps"):
+        config_mod.load(write(tmp_path, BASE.replace("fps = 50", "fsp = 50")), host)
+
+
+def test_wrong_option_type(tmp_path, host):
+    with pytest.raises(ConfigError, match=r"\[source\] fps: expected float, got str"):
+        config_mod.load(write(tmp_path, BASE.replace("fps = 50", 'fps = "fast"')), host)
+
+
+def test_bool_is_not_an_int(tmp_path, host):
+    with pytest.raises(ConfigError, match="trials: expected int, got bool"):
+        config_mod.load(write(tmp_path, BASE.replace("trials = 5", "trials = true")), host)
+
+
+def test_unknown_source_lists_available(tmp_path, host):
+    with pytest.raises(ConfigError, match=r"unknown source 'webcam' \(available: .*scripted"):
+        config_mod.load(write(tmp_path, BASE.replace('plugin = "scripted"', 'plugin = "webcam"')), host)
+
+
+def test_incompatible_detector_estimator_pair_names_both(tmp_path, host):
+    text = BASE.replace('[estimator]\nplugin = "truth"', '[estimator]\nplugin = "needs-world"')
+    with pytest.raises(ConfigError, match="estimator 'needs-world' needs world_landmarks, which detector 'truth'"):
+        config_mod.load(write(tmp_path, text), host)
+
+
+def test_invalid_toml_and_missing_file(tmp_path, host):
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        config_mod.load(write(tmp_path, "[store\n"), host)
+    with pytest.raises(ConfigError, match="cannot read config"):
+        config_mod.load(tmp_path / "missing.toml", host)
+
+
+def test_tracker_table_instead_of_array(tmp_path, host):
+    with pytest.raises(ConfigError, match=r"write \[\[tracker\]\]"):
+        config_mod.load(write(tmp_path, BASE + '[tracker]\nplugin = "scripted-em"\n'), host)
+
+
+def test_negative_duration_rejected(tmp_path, host):
+    with pytest.raises(ConfigError, match="trial_duration_s must be positive"):
+        config_mod.load(write(tmp_path, BASE + "trial_duration_s = -1\n"), host)

@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+
+from edge_agent import kinematics as kin
+
+
+def reach(t, t0=0.5, duration=1.0, distance=300.0):
+    tau = np.clip((t - t0) / duration, 0, 1)
+    x = distance * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)
+    return np.stack([x, np.zeros_like(x), np.full_like(x, 500.0)], axis=1)
+
+
+def test_minimum_jerk_peak_speed_and_timing():
+    t = np.arange(0, 3, 1 / 60)
+    w = reach(t)
+    k = kin.compute(t, w + [0, 40, 0], w - [0, 40, 0], w)
+    m = kin.trial_metrics(k, go_s=0.2)
+    assert m["peak_speed_mm_s"] == pytest.approx(1.875 * 300, rel=0.02)
+    assert m["time_to_peak_speed_pct"] == pytest.approx(50, abs=4)
+    assert m["peak_aperture_mm"] == pytest.approx(80, rel=0.01)
+    assert m["path_length_mm"] == pytest.approx(300, rel=0.05)
+    assert 0.3 < m["reaction_time_s"] < 0.45
+    assert m["sparc"] < 0 and m["log_dimensionless_jerk"] < 0
+
+
+def test_short_gaps_are_interpolated_long_gaps_kept():
+    t = np.arange(0, 2, 0.01)
+    w = reach(t)
+    w[50:55] = np.nan  # 0.05 s
+    w[120:150] = np.nan  # 0.3 s
+    k = kin.compute(t, w, w, w)
+    assert np.all(np.isfinite(k.wrist_mm[50:55]))
+    assert np.all(np.isnan(k.wrist_mm[125:145]))
+
+
+def test_resampling_handles_dropped_frames():
+    t = np.arange(0, 3, 1 / 60)
+    keep = np.ones(len(t), bool)
+    keep[[40, 41, 70, 100]] = False
+    w = reach(t)
+    k = kin.compute(t[keep], w[keep], w[keep], w[keep])
+    assert k.t_s[1] - k.t_s[0] == pytest.approx(1 / 60)
+    assert np.nanmax(k.wrist_speed_mm_s) == pytest.approx(562.5, rel=0.02)
+
+
+def test_no_movement_gives_no_onset_and_none_metrics():
+    t = np.arange(0, 2, 0.01)
+    w = np.tile([0.0, 0.0, 500.0], (len(t), 1))
+    m = kin.trial_metrics(kin.compute(t, w, w, w), go_s=0.1)
+    assert all(v is None for v in m.values())
+
+
+def test_onset_needs_the_hold_time():
+    t = np.arange(0, 1, 0.01)
+    speed = np.zeros_like(t)
+    speed[20:23] = 100  # 30 ms blip: not an onset
+    speed[50:90] = 100
+    on, off = kin.find_onset_offset(t, speed, 0.0, kin.KinematicsParams())
+    assert (on, off) == (50, 90)
+
+
+def test_smoothness_is_amplitude_invariant_and_penalises_tremor():
+    t = np.arange(0, 1, 0.001)
+    smooth = np.sin(np.pi * t) ** 2
+    shaky = smooth * (1 + 0.3 * np.sin(2 * np.pi * 6 * t))
+    assert kin.sparc(3 * smooth, 1000.0) == pytest.approx(kin.sparc(smooth, 1000.0))
+    assert -1.8 < kin.sparc(smooth, 1000.0) < -1.3
+    assert kin.sparc(shaky, 1000.0) < kin.sparc(smooth, 1000.0) - 0.3
+    ldlj = kin.log_dimensionless_jerk
+    assert ldlj(3 * smooth, 0.001) == pytest.approx(ldlj(smooth, 0.001))
+    assert ldlj(shaky, 0.001) < ldlj(smooth, 0.001) - 1

@@ -1,0 +1,63 @@
+import sqlite3
+
+from edge_agent.store import MIGRATIONS, Store, applied, connect, migrate
+
+
+def test_migrate_from_blank_applies_every_migration_once(tmp_path):
+    db = connect(tmp_path / "a.db")
+    ran = migrate(db)
+    assert ran == [m.__name__ for m in MIGRATIONS]
+    assert migrate(db) == []
+    assert applied(db) == ran
+    tables = set(db.table_names())
+    assert {"sessions", "trials", "frames", "keypoints", "points3d", "events", "tracker_samples",
+            "clock_pairs", "calibrations", "metrics", "session_plugins"} <= tables
+    assert "end_reason" in db["trials"].columns_dict
+
+
+def test_migrate_from_first_schema_keeps_data(tmp_path):
+    db = connect(tmp_path / "v1.db")
+    first = MIGRATIONS[0].__name__
+    assert migrate(db, upto=first) == [first]
+    db.execute("insert into sessions (subject, started_utc, anchor_t_ns, anchor_utc_ns) "
+               "values ('old', 'then', 1, 2)")
+    db.execute("insert into trials (session_id, idx, status, go_t_ns, start_t_ns) "
+               "values (1, 1, 'complete', 10, 0)")
+    db.conn.commit()
+    assert "end_reason" not in db["trials"].columns_dict
+    store = Store(tmp_path / "v1.db")
+    assert applied(store.db) == [m.__name__ for m in MIGRATIONS]
+    assert store.trials(1)[0]["status"] == "complete" and store.trials(1)[0]["end_reason"] is None
+    assert store.sessions()[0]["n_trials"] == 1
+
+
+def test_a_failing_migration_leaves_no_trace(tmp_path, monkeypatch):
+    from edge_agent.store import migrations as m
+
+    def m999_broken(db):
+        db.execute("create table half_done (x)")
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(m, "MIGRATIONS", MIGRATIONS + [m999_broken])
+    db = connect(tmp_path / "b.db")
+    try:
+        m.migrate(db)
+    except RuntimeError:
+        pass
+    assert "half_done" not in db.table_names()
+    assert "m999_broken" not in applied(db)
+
+
+def test_wal_mode_and_integrity(tmp_path):
+    store = Store(tmp_path / "w.db")
+    assert store.db.execute("pragma journal_mode").fetchone()[0] == "wal"
+    store.close()
+    assert sqlite3.connect(tmp_path / "w.db").execute("pragma integrity_check").fetchone()[0] == "ok"
+
+
+def test_calibrations_round_trip(tmp_path):
+    with Store(tmp_path / "c.db") as store:
+        assert store.latest_calibration("camera") is None
+        store.add_calibration("camera", {"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, name="a")
+        store.add_calibration("camera", {"K": "second"}, name="b")
+        assert store.latest_calibration("camera") == {"K": "second"}
