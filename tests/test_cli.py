@@ -1,0 +1,105 @@
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from click.testing import CliRunner
+
+from edge_agent import cli_record  # noqa: F401  (registers the commands)
+from edge_agent import config as config_mod
+from edge_agent.cli import cli
+from edge_agent.recorder import Recorder
+
+
+@pytest.fixture(scope="module")
+def module_host():
+    import fakeplugins
+    from edge_agent import cli as cli_mod
+    from edge_agent.plugins import PluginHost
+
+    host = PluginHost(strict=False)
+    host.load_entrypoints()
+    host.add(fakeplugins, name="fakeplugins", origin="tests")
+    cli_mod.set_host(host)
+    yield host
+    cli_mod.set_host(None)
+
+
+@pytest.fixture(scope="module")
+def recorded_db(tmp_path_factory, module_host):
+    tmp_path, cli_host = tmp_path_factory.mktemp("cli"), module_host
+    start = time.monotonic_ns() + int(0.1e9)
+    cfg = config_mod.parse({
+        "store": {"path": str(tmp_path / "s.db")},
+        "source": {"plugin": "scripted", "n_frames": 250, "start_ns": start, "go_s": [0.3]},
+        "detector": {"plugin": "truth"}, "estimator": {"plugin": "truth"},
+        "tracker": [{"plugin": "scripted-em", "start_ns": start, "go_s": [0.3]}],
+        "session": {"subject": "P042", "trials": 1, "trial_duration_s": 1.5, "pre_roll_s": 0.2},
+    }, cli_host, base_dir=tmp_path)
+    Recorder(cfg, cli_host, go_schedule_ns=[start + int(0.3e9)]).run()
+    return cfg.store_path
+
+
+def run(*args):
+    return CliRunner().invoke(cli, list(map(str, args)), catch_exceptions=False)
+
+
+def test_plugins_json_lists_every_field(module_host):
+    rows = json.loads(run("plugins", "--json").output)
+    row = next(r for r in rows if r["name"] == "scripted")
+    assert set(row) >= {"name", "kind", "origin", "available", "error"}
+    assert (row["kind"], row["origin"], row["available"]) == ("source", "tests", True)
+
+
+def test_sessions_json(recorded_db):
+    rows = json.loads(run("sessions", "--db", recorded_db, "--json").output)
+    assert rows == [{"id": 1, "subject": "P042", "started_utc": rows[0]["started_utc"], "n_trials": 1}]
+
+
+def test_export_json_follows_the_contract(recorded_db, tmp_path):
+    out = tmp_path / "s.json"
+    res = run("export", "--db", recorded_db, "--session", 1, "--format", "json", "--out", out)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert set(doc["session"]) >= {"id", "subject", "started_utc", "plugins", "config"}
+    assert {"name": "scripted", "kind": "source", "version": ""} in doc["session"]["plugins"]
+    t = doc["trials"][0]
+    assert set(t) >= {"id", "index", "status", "go_t_ns", "start_t_ns", "end_t_ns", "n_frames",
+                      "n_dropped", "events", "tracker_samples", "metrics"}
+    assert t["status"] == "complete" and t["events"][0]["kind"] == "go"
+    assert set(t["events"][0]) >= {"kind", "t_ns", "seq", "device_t_us"}
+    s = t["tracker_samples"][0]
+    assert set(s) == {"sensor", "t_ns", "frame", "x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz"}
+    assert t["metrics"]["peak_speed_mm_s"] > 400
+
+
+def test_export_csv_folder(recorded_db, tmp_path):
+    out = tmp_path / "csv"
+    assert run("export", "--db", recorded_db, "--session", 1, "--format", "csv", "--out", out).exit_code == 0
+    assert (out / "metrics.csv").read_text().startswith("trial_id,name,value")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["sessions", "--db", "/nonexistent.db"], "no such database"),
+    (["export", "--db", "{db}", "--session", "99", "--out", "{tmp}/x.json"], "no session 99"),
+    (["export", "--db", "{db}", "--session", "1", "--format", "xml", "--out", "{tmp}/x"], "unknown export format 'xml'"),
+    (["process", "/nonexistent.avi", "--detector", "truth", "--estimator", "truth", "--out", "{tmp}/o.csv"], "no such file"),
+    (["record", "--config", "/nonexistent.toml"], "cannot read config"),
+])
+def test_bad_input_is_exit_2_with_one_line(recorded_db, tmp_path, args, message):
+    args = [a.format(db=recorded_db, tmp=tmp_path) for a in args]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    lines = [l for l in res.output.splitlines() if l.strip()]
+    assert len(lines) == 1 and message in lines[0] and lines[0].startswith("edge-agent: error:")
+
+
+def test_console_script_bad_config_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[source]\nplugin = \"nope\"\n")
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "unknown source 'nope' (available:" in res.stderr
+    assert "Traceback" not in res.stderr
