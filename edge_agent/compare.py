@@ -1,0 +1,136 @@
+"""Camera kinematics against the EM reference (DESIGN §8 `compare`).
+
+EM positions are filtered with the same kinematics as the camera, then interpolated at the
+camera timestamps shifted by the offset (`t_em = t_cam + offset_s`). Without a given offset it
+is estimated by cross-correlating wrist speed over ±0.5 s, because the two systems' clocks are
+usually only roughly aligned when the EM data was exported by other software.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import kinematics as kin
+
+
+class CompareInputError(Exception):
+    """A CSV is missing, malformed or has too little data; the message names file and line."""
+
+
+@dataclass
+class Series:
+    t_s: np.ndarray
+    aperture_mm: np.ndarray
+    wrist_speed_mm_s: np.ndarray
+
+
+def read_camera_csv(path: Path) -> Series:
+    rows = _rows(path, ("t_s", "aperture_mm", "wrist_speed_mm_s"))
+    t = np.array([_num(r, "t_s", path, i) for i, r in rows])
+    ap = np.array([_num(r, "aperture_mm", path, i, missing=True) for i, r in rows])
+    sp = np.array([_num(r, "wrist_speed_mm_s", path, i, missing=True) for i, r in rows])
+    return Series(t, ap, sp)
+
+
+def read_em_csv(path: Path, params: kin.KinematicsParams) -> Series:
+    """EM CSV (`t_s,sensor,x_mm,y_mm,z_mm,...`) → filtered aperture and wrist speed."""
+    rows = _rows(path, ("t_s", "sensor", "x_mm", "y_mm", "z_mm"))
+    by_sensor: dict[str, list[tuple[float, list[float]]]] = {}
+    for i, r in rows:
+        pos = [_num(r, k, path, i) for k in ("x_mm", "y_mm", "z_mm")]
+        by_sensor.setdefault(r["sensor"], []).append((_num(r, "t_s", path, i), pos))
+    missing = {"thumb_tip", "index_tip", "wrist"} - set(by_sensor)
+    if missing:
+        raise CompareInputError(f"{path}: no samples for sensor(s) {', '.join(sorted(missing))} "
+                                f"(found: {', '.join(sorted(by_sensor)) or 'none'})")
+    t = np.array(sorted({s[0] for s in by_sensor["wrist"]}))
+    def on_t(name: str) -> np.ndarray:
+        ts = np.array([s[0] for s in by_sensor[name]])
+        xs = np.array([s[1] for s in by_sensor[name]])
+        order = np.argsort(ts)
+        return kin.resample(ts[order], xs[order], t, params.max_gap_s)
+    k = kin.compute(t, on_t("thumb_tip"), on_t("index_tip"), on_t("wrist"), params)
+    return Series(k.t_s, k.aperture_mm, k.wrist_speed_mm_s)
+
+
+def estimate_offset(cam: Series, em: Series, max_offset_s: float = 0.5, step_s: float = 0.001) -> float:
+    """Offset maximising the correlation of wrist speed, refined to `step_s`."""
+    best, best_r = 0.0, -np.inf
+    for off in np.arange(-max_offset_s, max_offset_s + step_s / 2, step_s):
+        em_at = _interp(em.t_s, em.wrist_speed_mm_s, cam.t_s + off)
+        ok = np.isfinite(em_at) & np.isfinite(cam.wrist_speed_mm_s)
+        if ok.sum() < 10:
+            continue
+        r = np.corrcoef(cam.wrist_speed_mm_s[ok], em_at[ok])[0, 1]
+        if r > best_r:
+            best, best_r = float(off), r
+    if not np.isfinite(best_r):
+        raise CompareInputError("camera and EM data do not overlap within ±0.5 s")
+    return round(best, 6)
+
+
+def agreement(cam: np.ndarray, ref: np.ndarray) -> dict[str, float | int | None]:
+    ok = np.isfinite(cam) & np.isfinite(ref)
+    n = int(ok.sum())
+    if n < 2:
+        return {"n": n, "rmse": None, "mae": None, "r": None, "bias": None, "loa_low": None,
+                "loa_high": None}
+    d = cam[ok] - ref[ok]
+    bias, sd = float(d.mean()), float(d.std(ddof=1))
+    r = float(np.corrcoef(cam[ok], ref[ok])[0, 1]) if np.std(cam[ok]) > 0 and np.std(ref[ok]) > 0 else None
+    return {"n": n, "rmse": float(math.sqrt(np.mean(d**2))), "mae": float(np.mean(np.abs(d))),
+            "r": r, "bias": bias, "loa_low": bias - 1.96 * sd, "loa_high": bias + 1.96 * sd}
+
+
+def compare(cam: Series, em: Series, offset_s: float | None = None) -> dict:
+    if offset_s is None:
+        offset_s = estimate_offset(cam, em)
+    t_em = cam.t_s + offset_s
+    return {
+        "offset_s": offset_s,
+        "aperture_mm": agreement(cam.aperture_mm, _interp(em.t_s, em.aperture_mm, t_em)),
+        "wrist_speed_mm_s": agreement(cam.wrist_speed_mm_s,
+                                      _interp(em.t_s, em.wrist_speed_mm_s, t_em)),
+    }
+
+
+def _interp(t: np.ndarray, x: np.ndarray, at: np.ndarray) -> np.ndarray:
+    out = np.full(len(at), np.nan)
+    inside = (at >= t[0]) & (at <= t[-1])
+    if len(t) < 2 or not inside.any():
+        return out
+    idx = np.clip(np.searchsorted(t, at[inside]), 1, len(t) - 1)
+    vals = np.interp(at[inside], t, x)
+    vals[~np.isfinite(x[idx]) | ~np.isfinite(x[idx - 1])] = np.nan
+    out[inside] = vals
+    return out
+
+
+def _rows(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict[str, str]]]:
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in needed if c not in (reader.fieldnames or [])]
+            if missing:
+                raise CompareInputError(f"{path}: line 1: missing column(s) {', '.join(missing)}")
+            rows = [(i + 2, r) for i, r in enumerate(reader)]
+    except OSError as exc:
+        raise CompareInputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if len(rows) < 10:
+        raise CompareInputError(f"{path}: only {len(rows)} data rows; need at least 10")
+    return rows
+
+
+def _num(row: dict[str, str], key: str, path: Path, line: int, missing: bool = False) -> float:
+    value = (row.get(key) or "").strip()
+    if value == "" and missing:
+        return math.nan
+    try:
+        return float(value)
+    except ValueError:
+        raise CompareInputError(f"{path}: line {line}: {key} is not a number: {value!r}") from None
