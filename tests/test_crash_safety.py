@@ -1,0 +1,85 @@
+"""SIGKILL mid-trial: the database stays sound, completed trials stay, the cut one is never
+complete. A real `edge-agent record` subprocess on the synthetic scene, GO cued by SIGUSR1."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from edge_agent.export import session_export
+from edge_agent.store import Store
+
+pytestmark = pytest.mark.slow
+
+
+def _sleep_until(t_ns):
+    delay = (t_ns - time.monotonic_ns()) / 1e9
+    if delay > 0:
+        time.sleep(delay)
+
+
+def test_sigkill_mid_trial_loses_nothing_committed(tmp_path):
+    from hil_mocks.synthetic_scene import MIN_PERIOD_S, Scenario
+
+    period = MIN_PERIOD_S
+    scenario = Scenario(n_trials=5, period_s=period, first_go_s=0.6, seed=3)
+    (tmp_path / "cam.json").write_text(json.dumps(scenario.camera_calibration(640, 480)))
+    start_ns = time.monotonic_ns() + int(3e9)
+    (tmp_path / "agent.toml").write_text(f"""
+[store]
+path = "crash.db"
+[source]
+plugin = "synthetic"
+fps = 60
+trials = 5
+period_s = {period}
+first_go_s = 0.6
+seed = 3
+start_ns = {start_ns}
+[detector]
+plugin = "color-markers"
+[estimator]
+plugin = "marker-depth"
+calibration = "cam.json"
+[session]
+subject = "CRASH"
+trials = 5
+trial_duration_s = {period - 0.6}
+pre_roll_s = 0.4
+""")
+    proc = subprocess.Popen([sys.executable, "-m", "edge_agent", "record", "--config",
+                             str(tmp_path / "agent.toml")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for go_s in scenario.go_times_s[:3]:
+            _sleep_until(start_ns + int(go_s * 1e9))
+            assert proc.poll() is None, proc.stderr.read()
+            proc.send_signal(signal.SIGUSR1)
+        _sleep_until(start_ns + int((scenario.go_times_s[2] + 2.0) * 1e9))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    db = tmp_path / "crash.db"
+    con = sqlite3.connect(db)
+    assert con.execute("pragma integrity_check").fetchone()[0] == "ok"
+    rows = con.execute("select idx, status, n_frames from trials order by idx").fetchall()
+    con.close()
+    assert [r[:2] for r in rows] == [(1, "complete"), (2, "complete"), (3, "recording")]
+    with Store(db) as store:
+        cut = store.trials(1)[2]
+        frames = store.frames(cut["id"])
+        # frames of the cut trial up to about 0.5 s before the kill were committed
+        assert len(frames) >= 60 * 2.4 - 35
+        assert [t["status"] for t in session_export(store, 1)["trials"]] == \
+            ["complete", "complete", "incomplete"]
+        for t in store.trials(1)[:2]:
+            assert store.metrics(t["id"])["peak_speed_mm_s"] > 0
+        assert store.mark_unfinished_incomplete() == 1
+        assert store.trials(1)[2]["status"] == "incomplete"

@@ -1,0 +1,47 @@
+"""`edge-agent demo` end to end, as a user runs it: 5 complete trials whose metrics match the
+synthetic ground truth within 5%."""
+
+import json
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+CHECKED = ("peak_speed_mm_s", "peak_aperture_mm", "reaction_time_s", "movement_time_s")
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("demo")
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "demo", "--workdir", str(workdir),
+                          "--json"], capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr
+    return workdir, json.loads(res.stdout)
+
+
+def test_demo_stores_five_complete_trials_matching_truth(demo_run):
+    workdir, report = demo_run
+    trials = report["trials"]
+    assert [t["status"] for t in trials] == ["complete"] * 5
+    for t in trials:
+        for name in CHECKED:
+            got, want = t["metrics"][name], t["truth"][name]
+            assert got == pytest.approx(want, rel=0.05), (t["index"], name, got, want)
+    con = sqlite3.connect(workdir / "edge-agent.db")
+    assert con.execute("select count(*) from trials where status = 'complete'").fetchone()[0] == 5
+    assert con.execute("pragma integrity_check").fetchone()[0] == "ok"
+
+
+def test_demo_writes_report_and_videos(demo_run):
+    workdir, report = demo_run
+    summary = json.loads((workdir / "report" / "summary.json").read_text())
+    assert len(summary["trials"]) == 5
+    session = json.loads((workdir / "report" / f"session-{report['session']}.json").read_text())
+    for t in session["trials"]:
+        assert (workdir / t["video_path"]).stat().st_size > 10_000
+        lines = (workdir / t["timestamps_path"]).read_text().splitlines()
+        assert lines[0] == "frame,t_ns" and len(lines) - 1 == t["n_frames"]
+        assert t["n_dropped"] == 0
