@@ -31,6 +31,7 @@ def session_export(store: Store, session_id: int) -> dict[str, Any]:
             "id": s["id"], "subject": s["subject"], "started_utc": s["started_utc"],
             "anchor": {"t_ns": s["anchor_t_ns"], "utc_ns": s["anchor_utc_ns"]},
             "ended_t_ns": s["ended_t_ns"],
+            "source_info": json.loads(s["source_info_json"]) if s["source_info_json"] else None,
             "plugins": store.session_plugins(session_id),
             "config": json.loads(s["config_json"]) if s["config_json"] else {},
         },

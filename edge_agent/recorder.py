@@ -11,6 +11,7 @@ arrives. All writes go through the store's `Writer`.
 from __future__ import annotations
 
 import collections
+import json
 import logging
 import queue
 import threading
@@ -162,6 +163,11 @@ class Recorder:
 
     def _start_capture(self) -> None:
         self.source.open()
+        if hasattr(self.source, "info"):
+            info = self.source.info()
+            self.writer.run(lambda db: db.execute(
+                "update sessions set source_info_json = ? where id = ?",
+                [json.dumps(info, default=str), self.session.id]))
         self._capture_thread = threading.Thread(target=self._capture, name="capture", daemon=True)
         self._capture_thread.start()
 

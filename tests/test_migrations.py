@@ -61,3 +61,26 @@ def test_calibrations_round_trip(tmp_path):
         store.add_calibration("camera", {"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, name="a")
         store.add_calibration("camera", {"K": "second"}, name="b")
         assert store.latest_calibration("camera") == {"K": "second"}
+
+
+def test_full_database_is_a_clear_error_and_keeps_committed_rows(tmp_path):
+    from edge_agent.store import StoreError, Writer
+    from edge_agent.store import store as st
+
+    writer = Writer(tmp_path / "full.db")
+    session = writer.run(lambda db: st.create_session(db, subject="F", config={}, plugins=[],
+                                                      workdir=tmp_path))
+    pages = writer.run(lambda db: db.execute("pragma page_count").fetchone()[0])
+    writer.run(lambda db: db.execute(f"pragma max_page_count = {pages + 2}"))
+    for i in range(5000):
+        writer.insert("events", {"session_id": session.id, "kind": "ttl", "t_ns": i,
+                                 "detail": "x" * 200})
+    try:
+        writer.flush()
+    except StoreError as exc:
+        assert "full" in str(exc) and "committed before is safe" in str(exc)
+    else:
+        raise AssertionError("a full database must be reported")
+    writer.close()
+    with Store(tmp_path / "full.db") as store:
+        assert store.sessions()[0]["subject"] == "F"

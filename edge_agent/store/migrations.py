@@ -119,8 +119,10 @@ def m004_calibrations(db: sqlite_utils.Database) -> None:
 
 
 @migration
-def m005_trial_details(db: sqlite_utils.Database) -> None:
-    """Per-trial kinematics parameters, source health and why a trial was cut short."""
+def m005_runtime_details(db: sqlite_utils.Database) -> None:
+    """Negotiated source settings per session; per trial the kinematics parameters, the
+    source's health and why the trial ended early."""
+    db["sessions"].add_column("source_info_json", str)
     trials = db["trials"]
     trials.add_column("kinematics_json", str)
     trials.add_column("source_health_json", str)
