@@ -1,0 +1,102 @@
+"""`edge-agent models provision`: sha256 checks, idempotence, repair, clear errors.
+
+Wheels are built in tmp_path from the provisioned originals (the real MediaPipe bytes), so the
+tests need no network; they skip only when provisioning was never run on this machine.
+"""
+
+import json
+import zipfile
+
+import pytest
+from click.testing import CliRunner
+
+from edge_agent import cli_models  # noqa: F401  (registers the commands)
+from edge_agent import models
+from edge_agent.cli import cli
+from edge_agent.models import provision as prov
+
+
+@pytest.fixture(scope="module")
+def originals():
+    try:
+        paths = {name: models.model_path(name) for name in prov.SOURCES}
+    except models.ModelMissing as exc:
+        pytest.skip(f"models not provisioned on this machine ({exc})")
+    return {name: p.read_bytes() for name, p in paths.items()}
+
+
+def make_wheel(path, members):
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("mediapipe/__init__.py", "")
+        for name, data in members.items():
+            z.writestr(prov.WHEEL_PREFIX + prov.SOURCES[name][0], data)
+    return path
+
+
+def run(*args):
+    return CliRunner().invoke(cli, list(map(str, args)), catch_exceptions=False)
+
+
+def test_provision_from_wheel_is_complete_then_idempotent_then_repairs(originals, tmp_path):
+    wheel = make_wheel(tmp_path / "mediapipe-0.10.21-py3-none-any.whl", originals)
+    out = tmp_path / "models"
+    first = prov.provision(directory=out, from_wheel=wheel)
+    assert not first.up_to_date
+    assert set(first.files) == set(models.CATALOG)
+    manifest = json.loads((out / models.MANIFEST).read_text())
+    assert manifest["converter_version"] == prov.CONVERTER_VERSION
+    for name, digest in manifest["files"].items():
+        assert prov.file_sha256(out / name) == digest
+    with zipfile.ZipFile(out / "hand_landmarker.task") as task:
+        assert task.read("hand_detector.tflite") == originals["palm_detection_full.tflite"]
+        assert task.read("hand_landmarks_detector.tflite") == originals["hand_landmark_full.tflite"]
+
+    stamp = (out / "hand_landmark_lite.onnx").stat().st_mtime_ns
+    assert prov.provision(directory=out, from_wheel=wheel).up_to_date
+    assert prov.provision(directory=out).up_to_date  # no wheel needed when all is intact
+    assert (out / "hand_landmark_lite.onnx").stat().st_mtime_ns == stamp
+
+    (out / "hand_landmark_lite.onnx").write_bytes(b"truncated")
+    assert prov.check(out)["hand_landmark_lite.onnx"] == "modified"
+    repaired = prov.provision(directory=out, from_wheel=wheel)
+    assert not repaired.up_to_date
+    assert prov.check(out) == {name: "ok" for name in models.CATALOG}
+    assert repaired.files == first.files  # the conversion is deterministic
+
+
+def test_a_tampered_model_is_refused_with_both_hashes(originals, tmp_path):
+    bad = dict(originals)
+    data = originals["hand_landmark_lite.tflite"]
+    bad["hand_landmark_lite.tflite"] = data[:100] + bytes([data[100] ^ 1]) + data[101:]
+    wheel = make_wheel(tmp_path / "tampered.whl", bad)
+    with pytest.raises(prov.ProvisionError) as err:
+        prov.provision(directory=tmp_path / "m", from_wheel=wheel)
+    assert err.value.usage
+    assert "hand_landmark_lite.tflite" in str(err.value)
+    assert prov.SOURCES["hand_landmark_lite.tflite"][1] in str(err.value)
+    assert not (tmp_path / "m" / models.MANIFEST).exists()
+
+
+def test_cli_bad_wheels_exit_2_with_one_line(tmp_path):
+    notzip = tmp_path / "mediapipe.whl"
+    notzip.write_text("not a zip")
+    result = run("models", "provision", "--from-wheel", notzip, "--data-dir", tmp_path / "m")
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines() == [f"edge-agent: error: {notzip}: not a wheel (zip) file"]
+
+    newer = make_wheel(tmp_path / "mediapipe-0.10.30.whl", {})
+    result = run("models", "provision", "--from-wheel", newer, "--data-dir", tmp_path / "m")
+    assert result.exit_code == 2
+    assert "is not in this wheel" in result.output and "0.10.21" in result.output
+
+
+def test_missing_models_tell_the_user_to_provision(tmp_path, monkeypatch):
+    monkeypatch.setenv(models.DATA_DIR_ENV, str(tmp_path / "empty"))
+    with pytest.raises(models.ModelMissing, match="run `edge-agent models provision`"):
+        models.model_path("palm_detection_lite.onnx")
+    with pytest.raises(models.ModelMissing, match=f"--data-dir {tmp_path / 'other'}"):
+        models.model_path("palm_detection_lite.onnx", tmp_path / "other")
+    listing = json.loads(run("models", "list", "--json").output)
+    assert listing["data_dir"] == str(tmp_path / "empty")
+    assert {m["name"]: m["state"] for m in listing["models"]} == {
+        name: "missing" for name in models.CATALOG}
