@@ -1,0 +1,193 @@
+"""The `stereo-depth` estimator: 3D keypoints from a depth frame aligned to the colour image.
+
+An OAK's stereo depth (`Frame.depth_mm`, 0 = no depth) gives z along the optical axis for
+every colour pixel, so any detector's 2D points become 3D by back-projection. A single pixel
+is noisy and, at a fingertip, often falls off the finger onto the table, so depth is the median
+of the valid pixels in a small window; when too few pixels are valid, or their spread says the
+window straddles a depth edge, the point is left out rather than guessed.
+
+Intrinsics come from the camera calibration JSON when one is configured (it has distortion
+too), otherwise from the frame itself (`Frame.intrinsics`, the OAK's factory calibration).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edge_agent.hookspecs import hookimpl
+from edge_agent.plugins import Option
+from edge_agent.types import (Frame, Keypoints2D, PluginContext, PluginError, Point3D, Points3D,
+                              canonical_name)
+
+log = logging.getLogger(__name__)
+
+#: Calibration and frames whose aspect ratios differ by more than this are not the same camera
+#: mode (a crop, not a scale), so the calibration cannot simply be rescaled.
+ASPECT_TOLERANCE = 0.01
+
+OPTIONS = {
+    "calibration": Option(str, "", "camera calibration JSON (DESIGN §8); empty: use the "
+                                   "intrinsics the source carries with each frame"),
+    "window_px": Option(int, 5, "side of the square depth window around each keypoint (odd)"),
+    "min_valid_fraction": Option(float, 0.3, "leave a point out when fewer window pixels "
+                                             "than this have depth"),
+    "max_spread_mm": Option(float, 20.0, "leave a point out when the window's depths spread "
+                                         "more than this (median absolute deviation)"),
+    "min_depth_mm": Option(float, 100.0, "depths nearer than this are invalid"),
+    "max_depth_mm": Option(float, 5000.0, "depths farther than this are invalid"),
+}
+
+
+class Intrinsics:
+    """K (and distortion) for one image size."""
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray | None, image_size: tuple[int, int]):
+        self.K = np.asarray(K, dtype=float)
+        self.dist = None if dist is None or not np.any(dist) else np.asarray(dist, dtype=float)
+        self.image_size = image_size
+
+    def scaled_to(self, width: int, height: int) -> "Intrinsics":
+        """The same camera at another output size (pixel centres stay centres)."""
+        w0, h0 = self.image_size
+        if (w0, h0) == (width, height):
+            return self
+        if abs(width / height - w0 / h0) > ASPECT_TOLERANCE * (w0 / h0):
+            raise PluginError(f"stereo-depth: calibration is for {w0}x{h0} but frames are "
+                              f"{width}x{height}, a different aspect ratio (a crop?); "
+                              "calibrate at this size")
+        sx, sy = width / w0, height / h0
+        K = self.K.copy()
+        K[0, 0] *= sx
+        K[0, 1] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return Intrinsics(K, self.dist, (width, height))
+
+    def normalized(self, u_px: float, v_px: float) -> tuple[float, float]:
+        """The ray through pixel (u, v) as (x/z, y/z), undistorted when distortion is known."""
+        if self.dist is not None:
+            import cv2
+
+            pt = cv2.undistortPoints(np.array([[[u_px, v_px]]], dtype=np.float64), self.K,
+                                     self.dist)
+            return float(pt[0, 0, 0]), float(pt[0, 0, 1])
+        fx, s, cx = self.K[0]
+        fy, cy = self.K[1, 1], self.K[1, 2]
+        y = (v_px - cy) / fy
+        return (u_px - cx - s * y) / fx, y
+
+
+def load_calibration(path: Path) -> Intrinsics:
+    """Read K, dist and image_size from a camera calibration JSON, naming what is wrong."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise PluginError(f"stereo-depth: cannot read calibration {path}: "
+                          f"{exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise PluginError(f"stereo-depth: {path} is not valid JSON: {exc}") from None
+    try:
+        K = np.array(doc["K"], dtype=float)
+        w, h = (int(x) for x in doc["image_size"])
+        dist = np.array(doc.get("dist", []), dtype=float).ravel()
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PluginError(f"stereo-depth: {path}: needs K (3x3), image_size [w, h] and dist "
+                          f"({type(exc).__name__}: {exc})") from None
+    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0 or w <= 0 or h <= 0:
+        raise PluginError(f"stereo-depth: {path}: K must be 3x3 with positive focal lengths "
+                          "and image_size positive")
+    if dist.size not in (0, 4, 5, 8, 12, 14):
+        raise PluginError(f"stereo-depth: {path}: dist has {dist.size} terms; OpenCV takes "
+                          "4, 5, 8, 12 or 14")
+    return Intrinsics(K, dist if dist.size else None, (w, h))
+
+
+class StereoDepthEstimator:
+    def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
+        self.opts = options
+        self._calibration = (load_calibration(ctx.resolve(options["calibration"]))
+                             if options["calibration"] else None)
+        self._scaled: Intrinsics | None = None
+        self._warned_no_depth = False
+
+    def _intrinsics(self, frame: Frame) -> Intrinsics:
+        h, w = frame.image.shape[:2]
+        if self._calibration is not None:
+            if self._scaled is None or self._scaled.image_size != (w, h):
+                self._scaled = self._calibration.scaled_to(w, h)
+            return self._scaled
+        if frame.intrinsics is None:
+            raise PluginError("stereo-depth: no intrinsics: set calibration = \"camera.json\" "
+                              "or use a source that carries them (depthai)")
+        return Intrinsics(frame.intrinsics, None, (w, h))
+
+    def estimate(self, keypoints: Keypoints2D, frame: Frame) -> Points3D:
+        out = Points3D(t_ns=keypoints.t_ns, seq=keypoints.seq)
+        depth = frame.depth_mm
+        if depth is None:
+            if not self._warned_no_depth:
+                log.warning("stereo-depth: frames carry no depth (enable depth = true on the "
+                            "depthai source); no 3D points")
+                self._warned_no_depth = True
+            return out
+        intr = self._intrinsics(frame)
+        img_h, img_w = frame.image.shape[:2]
+        sx, sy = depth.shape[1] / img_w, depth.shape[0] / img_h
+        for name, kp in keypoints.points.items():
+            ud = (kp.u_px + 0.5) * sx - 0.5
+            vd = (kp.v_px + 0.5) * sy - 0.5
+            sample = self.window_depth(depth, ud, vd)
+            if sample is None:
+                continue
+            z_mm, quality = sample
+            x, y = intr.normalized(kp.u_px, kp.v_px)
+            key = canonical_name(name)
+            out.points[key] = Point3D(key, x * z_mm, y * z_mm, z_mm,
+                                      quality=quality * float(kp.confidence))
+        return out
+
+    def window_depth(self, depth: np.ndarray, u: float, v: float) -> tuple[float, float] | None:
+        """(median depth in mm, quality in [0, 1]) around (u, v) in depth pixels, or None."""
+        col, row = int(round(u)), int(round(v))
+        h, w = depth.shape[:2]
+        if not (0 <= col < w and 0 <= row < h):
+            return None
+        r = self.opts["window_px"] // 2
+        patch = np.asarray(depth[max(0, row - r):row + r + 1, max(0, col - r):col + r + 1],
+                           dtype=float)
+        valid = patch[(patch >= self.opts["min_depth_mm"]) & (patch <= self.opts["max_depth_mm"])]
+        # The full window is the denominator, so a window clipped by the image edge counts
+        # its missing part as invalid.
+        fraction = valid.size / float((2 * r + 1) ** 2)
+        if valid.size == 0 or fraction < self.opts["min_valid_fraction"]:
+            return None
+        z = float(np.median(valid))
+        spread = float(np.median(np.abs(valid - z)))
+        if spread > self.opts["max_spread_mm"]:
+            return None
+        return z, fraction * (1.0 - spread / self.opts["max_spread_mm"])
+
+
+def _factory(options: dict[str, Any], ctx: PluginContext) -> StereoDepthEstimator:
+    w = options["window_px"]
+    if w < 1 or w % 2 == 0:
+        raise PluginError(f"stereo-depth: window_px must be a positive odd number, not {w}")
+    if not 0 < options["min_valid_fraction"] <= 1:
+        raise PluginError("stereo-depth: min_valid_fraction must be in (0, 1]")
+    if options["max_spread_mm"] <= 0:
+        raise PluginError("stereo-depth: max_spread_mm must be positive")
+    if not 0 <= options["min_depth_mm"] < options["max_depth_mm"]:
+        raise PluginError("stereo-depth: need 0 <= min_depth_mm < max_depth_mm")
+    return StereoDepthEstimator(options, ctx)
+
+
+@hookimpl
+def register_estimators(register: Any) -> None:
+    register("stereo-depth", _factory, options=OPTIONS, requires=set(),
+             summary="3D keypoints from OAK stereo depth aligned to colour (robust window median)")
