@@ -96,6 +96,7 @@ def _add_commands(group: click.Group) -> None:
     # -- further core command modules register here ----------------------------------------
     from . import cli_models  # noqa: F401  (models provision, models list)
     from . import cli_compare  # noqa: F401
+    from . import cli_doctor  # noqa: F401  (doctor)
     host = get_host()
     host.hook.register_commands(cli=group)
 
