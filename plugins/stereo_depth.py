@@ -148,7 +148,7 @@ class StereoDepthEstimator:
             z_mm, quality = sample
             x, y = intr.normalized(kp.u_px, kp.v_px)
             key = canonical_name(name)
-            out.points[key] = Point3D(key, x * z_mm, y * z_mm, z_mm,
+            out.points[key] = Point3D(key, float(x * z_mm), float(y * z_mm), z_mm,
                                       quality=quality * float(kp.confidence))
         return out
 
