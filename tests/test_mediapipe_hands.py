@@ -1,0 +1,125 @@
+"""mediapipe-hands: registration and availability everywhere; the real graph where mediapipe is.
+
+The tests marked `needs_mediapipe` run wherever `pip install '.[mediapipe]'` was done and
+check the plugin against the fixtures recorded straight from mediapipe (record_fixtures.py),
+so a wrong pixel convention or a mixed-up hand would show.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from edge_agent.plugins import PluginHost, PluginUnavailable
+from edge_agent.types import HAND_LANDMARKS, Frame, PluginContext, PluginError
+from edge_agent_plugins import mediapipe_hands as mph
+
+DATA = Path(__file__).parent / "data" / "hands"
+FIXTURES = json.loads((DATA / "mediapipe_fixtures.json").read_text())
+HAVE_MEDIAPIPE = mph.unavailable_reason() is None
+needs_mediapipe = pytest.mark.skipif(not HAVE_MEDIAPIPE, reason="mediapipe is not installed")
+
+
+@pytest.fixture(scope="module")
+def provider():
+    host = PluginHost(strict=False)
+    host.load_entrypoints()
+    assert [f for f in host.failures if f.name == "mediapipe-hands"] == []
+    return host.get("detector", "mediapipe-hands")
+
+
+def test_registers_its_features_and_availability(provider):
+    assert provider.provides == {"landmarks21", "world_landmarks"}
+    assert provider.available == HAVE_MEDIAPIPE
+    if not HAVE_MEDIAPIPE:
+        assert "pip install 'edge-agent[mediapipe]'" in provider.unavailable
+        with pytest.raises(PluginUnavailable, match="mediapipe"):
+            provider.create({}, PluginContext(config_dir=Path("."), data_dir=Path(".")))
+
+
+def test_a_mediapipe_without_solutions_is_reported(tmp_path, monkeypatch):
+    """0.10.30 and later have no mp.solutions: say so instead of failing at the first frame."""
+    fake = tmp_path / "mediapipe"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "mediapipe", raising=False)
+    reason = mph.unavailable_reason()
+    assert reason is not None and "no mp.solutions.hands" in reason and "0.10.14" in reason
+
+
+def test_pixels_follow_the_core_convention():
+    """x = 0.5 is the middle of the image: pixel 319.5 of 640 with centres at integers."""
+    normalised = [(0.5, 0.5)] * 20 + [(-0.1, 0.5)]
+    points = mph.landmarks_to_points(normalised, width=640, height=480)
+    assert list(points) == list(HAND_LANDMARKS)
+    assert points["wrist"].u_px == pytest.approx(319.5) and points["wrist"].v_px == pytest.approx(239.5)
+    assert points["wrist"].confidence == 1.0
+    assert points["pinky_tip"].confidence == 0.0  # outside the image: a guess, not a sighting
+
+
+def _hand(label, size):
+    pts = mph.landmarks_to_points([(0.1 + size * i / 20, 0.2 + size * i / 20) for i in range(21)],
+                                  width=100, height=100)
+    return {"label": label, "score": 0.9, "points": pts, "world_mm": {}}
+
+
+def test_picks_the_asked_hand_mediapipe_labels_mirrored():
+    small_right_label, big_left_label = _hand("Right", 0.2), _hand("Left", 0.6)
+    hands = [small_right_label, big_left_label]
+    assert mph.pick_hand(hands, "any") is big_left_label
+    assert mph.pick_hand(hands, "right") is big_left_label  # MediaPipe's "Left" = subject's right
+    assert mph.pick_hand(hands, "left") is small_right_label
+    assert mph.pick_hand([big_left_label], "left") is None
+
+
+@pytest.mark.parametrize("bad, message", [({"model": "huge"}, "model must be one of lite, full"),
+                                          ({"hand": "both"}, "hand must be one of"),
+                                          ({"max_hands": 0}, "max_hands must be at least 1")])
+def test_bad_options_are_plugin_errors(provider, bad, message):
+    with pytest.raises(PluginError, match=message):
+        mph.MediaPipeHands({**provider.defaults(), **bad}, None)
+
+
+def _frame(name):
+    return Frame(image=cv2.imread(str(DATA / name)), t_ns=0, seq=0)
+
+
+@needs_mediapipe
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["lite", "full"])
+def test_matches_the_recorded_mediapipe_landmarks(provider, model):
+    ctx = PluginContext(config_dir=DATA, data_dir=DATA)
+    for name, info in FIXTURES["images"].items():
+        det = provider.create({"model": model, "tracking": False}, ctx)
+        try:
+            kp = det.detect(_frame(name))
+        finally:
+            det.close()
+        hands = info["hands"][model]
+        if not hands:
+            assert kp.points == {}, name
+            continue
+        ref = hands[0]["landmarks"]
+        got = np.array([[kp.points[lm["name"]].u_px, kp.points[lm["name"]].v_px] for lm in ref])
+        want = np.array([[lm["u_px"], lm["v_px"]] for lm in ref])
+        assert np.abs(got - want).max() < 0.5, name
+        world = np.array([kp.world_mm[w["name"]] for w in hands[0]["world_mm"]])
+        assert np.abs(world - [[w["x_mm"], w["y_mm"], w["z_mm"]] for w in hands[0]["world_mm"]]).max() < 0.5
+
+
+@needs_mediapipe
+@pytest.mark.slow
+def test_tracking_mode_keeps_the_hand_over_frames(provider):
+    det = provider.create({"model": "lite", "tracking": True}, PluginContext(config_dir=DATA, data_dir=DATA))
+    try:
+        frame = _frame("hand_side_src.jpg")
+        found = [bool(det.detect(frame).points) for _ in range(5)]
+        assert all(found)
+    finally:
+        det.close()
