@@ -1,0 +1,228 @@
+"""What the serial device plugins share: opening a port, one reader thread, reconnecting.
+
+Not an entry point itself; `serial_trigger`, `ndi_aurora` and `polhemus_liberty` build on it.
+
+Life of a device: `start()` opens the port and runs the device's setup in the caller's thread,
+so a wrong path or a silent device fails the recording at once with a clear message. Then one
+reader thread owns the port. If the port fails (unplugged adapter: the read raises; a device
+that stops answering: the subclass raises `DeviceLost`) the device emits exactly one
+`Event(kind="error")`, then reopens with exponential backoff and runs the setup again, so a
+replugged device resumes without restarting the agent.
+
+Ports are opened without hardware handshake and without waiting for DSR/CTS: pseudo-terminals
+(and some adapters) have no modem lines, and the protocols here do not use them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from edge_agent.plugins import Option
+from edge_agent.types import Event, PluginContext, PluginError
+
+log = logging.getLogger(__name__)
+
+#: How long one read may block, so the thread notices `close()` promptly.
+READ_TIMEOUT_S = 0.05
+
+
+class DeviceLost(Exception):
+    """The port is open but the device no longer behaves: reconnect from scratch."""
+
+
+class ProtocolError(Exception):
+    """A reply that makes no sense (bad CRC, wrong length, an error code) during setup."""
+
+
+def serial_options(baudrate: int) -> dict[str, Option]:
+    return {
+        "port": Option(str, help="serial device path, e.g. /dev/ttyACM0 or a udev symlink"),
+        "baudrate": Option(int, baudrate, "line speed"),
+        "reconnect_max_s": Option(float, 5.0,
+                                  "longest wait between attempts to reopen a lost port"),
+    }
+
+
+class FaultLog:
+    """Counts bad input by kind and logs only the first of each kind.
+
+    A noisy line at 1 kHz must not flood the log, but the first occurrence of each kind is
+    worth a warning; the counts are exposed as `stats`.
+    """
+
+    def __init__(self, label: str, counts: Counter[str], logger: logging.Logger) -> None:
+        self.label, self.counts, self.log = label, counts, logger
+        self._logged: set[str] = set()
+
+    def __call__(self, kind: str, detail: object = "", n: int = 1) -> None:
+        self.counts[kind] += n
+        if kind not in self._logged:
+            self._logged.add(kind)
+            self.log.warning("%s: %s%s (counted from now on, not logged again)", self.label,
+                             kind.replace("_", " "), f": {detail!r}" if detail != "" else "")
+
+
+class SerialDevice:
+    """Base of a serial device plugin; subclasses implement `_setup`, `_loop`, `_teardown`."""
+
+    plugin_name = "serial"
+
+    def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
+        self.port: str = options["port"]
+        self.baudrate: int = options["baudrate"]
+        self.reconnect_max_s: float = options["reconnect_max_s"]
+        if self.baudrate <= 0:
+            raise PluginError(f"{self.plugin_name}: baudrate must be positive")
+        self.ctx = ctx
+        self.log = ctx.log.getChild(self.plugin_name)
+        self.source = f"{self.plugin_name}:{self.port}"
+        self._stats: Counter[str] = Counter()
+        self.fault = FaultLog(self.source, self._stats, self.log)
+        self._ser: Any = None
+        self._segment = 1  # clock segment: a reconnect may mean the device restarted
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._write_lock = threading.Lock()
+
+    # -- public ----------------------------------------------------------------------------
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters: faults by kind, plus lines/frames, disconnects and reconnects."""
+        return dict(self._stats)
+
+    @property
+    def clock_name(self) -> str:
+        return self.source if self._segment == 1 else f"{self.source}#{self._segment}"
+
+    @property
+    def connected(self) -> bool:
+        return self._ser is not None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        try:
+            ser = self._open_and_setup()
+        except Exception as exc:  # noqa: BLE001 - every failure becomes one clear message
+            raise PluginError(f"{self.source}: {_reason(exc)}") from None
+        self._ser = ser
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=self.source, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    # -- subclass hooks --------------------------------------------------------------------
+
+    def _setup(self, ser: Any) -> None:
+        """Bring the device to streaming state on a freshly opened port."""
+
+    def _loop(self, ser: Any) -> None:
+        """Read until `self._stop` is set; raise on a lost port or a lost device."""
+        raise NotImplementedError
+
+    def _teardown(self, ser: Any) -> None:
+        """Leave the device idle before the port closes (best effort)."""
+
+    def _on_reconnect(self) -> None:
+        """Called before the setup after a loss: forget clock state of the old connection."""
+
+    # -- machinery -------------------------------------------------------------------------
+
+    def _open(self, baudrate: int | None = None) -> Any:
+        import serial
+
+        ser = serial.Serial()
+        ser.port = self.port
+        ser.baudrate = baudrate or self.baudrate
+        ser.timeout = READ_TIMEOUT_S
+        ser.write_timeout = 2.0
+        ser.rtscts = False
+        ser.dsrdtr = False
+        ser.xonxoff = False
+        ser.exclusive = True
+        ser.open()
+        ser.reset_input_buffer()
+        return ser
+
+    def _open_and_setup(self) -> Any:
+        ser = self._open()
+        try:
+            self._setup(ser)
+        except BaseException:
+            _close_quietly(ser)
+            raise
+        return ser
+
+    def _write(self, ser: Any, data: bytes) -> int:
+        """Write from any thread; returns the host time right before the bytes went out."""
+        with self._write_lock:
+            t = time.monotonic_ns()
+            ser.write(data)
+            return t
+
+    def _run(self) -> None:
+        import serial
+
+        ser = self._ser
+        backoff = 0.1
+        while not self._stop.is_set():
+            if ser is None:
+                try:
+                    ser = self._open_and_setup()
+                except Exception as exc:  # noqa: BLE001
+                    self.log.debug("%s: reopen failed: %s", self.source, _reason(exc))
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, self.reconnect_max_s)
+                    continue
+                self._ser = ser
+                backoff = 0.1
+                self._stats["reconnects"] += 1
+                self.log.warning("%s: device is back, recording resumes", self.source)
+            try:
+                self._loop(ser)
+            except (serial.SerialException, OSError, DeviceLost, ProtocolError) as exc:
+                self._lost(ser, _reason(exc))
+                ser = None
+            except Exception as exc:  # noqa: BLE001 - a parser bug must not end the recording
+                self.log.exception("%s: unexpected failure", self.source)
+                self._lost(ser, f"unexpected failure: {_reason(exc)}")
+                ser = None
+        if ser is not None:
+            try:
+                self._teardown(ser)
+            except Exception as exc:  # noqa: BLE001
+                self.log.debug("%s: teardown failed: %s", self.source, _reason(exc))
+            _close_quietly(ser)
+        self._ser = None
+
+    def _lost(self, ser: Any, reason: str) -> None:
+        self._ser = None
+        _close_quietly(ser)
+        self._stats["disconnects"] += 1
+        self.log.warning("%s: %s; retrying with backoff", self.source, reason)
+        self.ctx.emit_event(Event(kind="error", t_ns=time.monotonic_ns(), source=self.source,
+                                  detail=f"{self.port}: {reason}"))
+        self._segment += 1
+        self._on_reconnect()
+
+
+def _close_quietly(ser: Any) -> None:
+    try:
+        ser.close()
+    except Exception:  # noqa: BLE001 - the port may already be gone
+        pass
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    return text.splitlines()[0]
