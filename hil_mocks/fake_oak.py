@@ -255,8 +255,13 @@ class Pacer:
         self.first_arrival: int | None = None
         self.wall0 = time.monotonic_ns()
         self.stalled_ns = 0
+        # A scenario bound to the host clock at connect is released when its frames arrive;
+        # one with a fixed, artificial start is released at the same pace from now.
+        self.absolute = scenario.host_t0_ns is None
 
     def due_ns(self, frame: ScenarioFrame) -> int:
+        if self.absolute:
+            return frame.arrival_t_ns + self.stalled_ns
         if self.first_arrival is None:
             self.first_arrival = frame.arrival_t_ns
         return self.wall0 + (frame.arrival_t_ns - self.first_arrival) + self.stalled_ns
@@ -429,6 +434,7 @@ class FakeOakPipeline:
         self._running = False
         self._thread: threading.Thread | None = None
         self.connection: Connection | None = None
+        self.finished = threading.Event()  # every frame of the connection has been sent
 
     @property
     def device_id(self) -> str:
@@ -463,6 +469,7 @@ class FakeOakPipeline:
                     msg = FakeMessageGroup(group_seq, {"color": color, "depth": depth})
                 q.send(msg)
                 sent += 1
+            self.finished.set()
             if conn.segment.end == "idle":
                 return
             if _wait_drained(q.getSize, lambda: sent, sent, self._stop):
@@ -529,6 +536,7 @@ class ReplayOakPipeline:
         self.pipeline: Any = None
         self.connection: Connection | None = None
         self._delivered = 0
+        self.finished = threading.Event()  # every frame of the connection has been sent
 
     @property
     def device_id(self) -> str:
@@ -617,6 +625,7 @@ def _emitter_class(dai: Any) -> type:
                 if sc.depth:
                     self.depth.send(self._frame(f, sc.depth_mm(f), dai.ImgFrame.Type.RAW16))
                 sent += 1
+            self.owner.finished.set()
             if conn.segment.end == "idle":
                 return
             while self.isRunning():

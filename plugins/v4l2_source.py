@@ -34,7 +34,8 @@ from edge_agent.types import (ClockPair, DeviceLost, Frame, PluginContext, Plugi
 
 log = logging.getLogger(__name__)
 
-BY_ID_DIR = "/dev/v4l/by-id"
+#: Where device nodes live; tests point it at a temporary tree.
+DEV_DIR = "/dev"
 #: A gap longer than this many frame periods means frames were lost.
 DROP_GAP_PERIODS = 1.5
 #: A buffer timestamp counts as CLOCK_MONOTONIC when it is at most this far before the read…
@@ -272,12 +273,17 @@ class FakeBackend:
 # -- device paths ------------------------------------------------------------------------------
 
 
+def _by_id_dir() -> str:
+    return os.path.join(DEV_DIR, "v4l", "by-id")
+
+
+def _video_nodes() -> list[str]:
+    return sorted(glob.glob(os.path.join(DEV_DIR, "video*")), key=lambda p: (len(p), p))
+
+
 def by_id_links() -> dict[str, str]:
     """{/dev/v4l/by-id/<link>: /dev/videoN}: the names that survive replugging."""
-    out = {}
-    for link in sorted(glob.glob(os.path.join(BY_ID_DIR, "*"))):
-        out[link] = os.path.realpath(link)
-    return out
+    return {link: os.path.realpath(link) for link in sorted(glob.glob(os.path.join(_by_id_dir(), "*")))}
 
 
 def existing_devices() -> list[str]:
@@ -285,8 +291,7 @@ def existing_devices() -> list[str]:
     links = by_id_links()
     named = [f"{link} -> {target}" for link, target in links.items()]
     targets = set(links.values())
-    nodes = sorted(glob.glob("/dev/video*"), key=lambda p: (len(p), p))
-    return named + [n for n in nodes if n not in targets]
+    return named + [n for n in _video_nodes() if os.path.realpath(n) not in targets]
 
 
 def resolve_device(device: str) -> tuple[str, str | None]:
@@ -296,19 +301,19 @@ def resolve_device(device: str) -> tuple[str, str | None]:
         capture = [link for link in links if link.endswith("-video-index0")] or list(links)
         if capture:
             return links[capture[0]], capture[0]
-        nodes = sorted(glob.glob("/dev/video*"), key=lambda p: (len(p), p))
+        nodes = _video_nodes()
         if nodes:
             return nodes[0], None
         raise PluginError("v4l2: no camera found: there is no /dev/video* device "
                           "(is the webcam plugged in and the uvcvideo driver loaded?)")
     if device.isdigit():
-        device = f"/dev/video{device}"
+        device = os.path.join(DEV_DIR, f"video{device}")
     if not os.path.exists(device):
         found = existing_devices()
         raise PluginError(f"v4l2: {device} does not exist; cameras present: "
                           f"{', '.join(found) if found else 'none'}")
     real = os.path.realpath(device)
-    if device.startswith(BY_ID_DIR):
+    if os.path.dirname(os.path.abspath(device)) == _by_id_dir():
         return real, device
     alias = next((link for link, target in by_id_links().items() if target == real), None)
     if alias:
