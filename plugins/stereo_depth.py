@@ -3,8 +3,8 @@
 An OAK's stereo depth (`Frame.depth_mm`, 0 = no depth) gives z along the optical axis for
 every colour pixel, so any detector's 2D points become 3D by back-projection. A single pixel
 is noisy and, at a fingertip, often falls off the finger onto the table, so depth is the median
-of the valid pixels in a small window; when too few pixels are valid, or their spread says the
-window straddles a depth edge, the point is left out rather than guessed.
+of the valid pixels in a small window; when too few pixels are valid, or too few agree with
+their median (the window straddles a depth edge), the point is left out rather than guessed.
 
 Intrinsics come from the camera calibration JSON when one is configured (it has distortion
 too), otherwise from the frame itself (`Frame.intrinsics`, the OAK's factory calibration).
@@ -26,6 +26,10 @@ from edge_agent.types import (Frame, Keypoints2D, PluginContext, PluginError, Po
 
 log = logging.getLogger(__name__)
 
+#: Below this share of valid window pixels near the median, the window straddles a depth edge
+#: (finger over table) and the median could be either surface, so the point is left out. A
+#: MAD test would miss a 60/40 split, whose MAD is 0.
+MIN_AGREEMENT = 2 / 3
 #: Calibration and frames whose aspect ratios differ by more than this are not the same camera
 #: mode (a crop, not a scale), so the calibration cannot simply be rescaled.
 ASPECT_TOLERANCE = 0.01
@@ -36,8 +40,8 @@ OPTIONS = {
     "window_px": Option(int, 5, "side of the square depth window around each keypoint (odd)"),
     "min_valid_fraction": Option(float, 0.3, "leave a point out when fewer window pixels "
                                              "than this have depth"),
-    "max_spread_mm": Option(float, 20.0, "leave a point out when the window's depths spread "
-                                         "more than this (median absolute deviation)"),
+    "max_spread_mm": Option(float, 20.0, "window depths within this of the median agree; a "
+                                         "point whose window mostly disagrees is left out"),
     "min_depth_mm": Option(float, 100.0, "depths nearer than this are invalid"),
     "max_depth_mm": Option(float, 5000.0, "depths farther than this are invalid"),
 }
@@ -168,10 +172,11 @@ class StereoDepthEstimator:
         if valid.size == 0 or fraction < self.opts["min_valid_fraction"]:
             return None
         z = float(np.median(valid))
-        spread = float(np.median(np.abs(valid - z)))
-        if spread > self.opts["max_spread_mm"]:
+        inliers = valid[np.abs(valid - z) <= self.opts["max_spread_mm"]]
+        agreement = inliers.size / valid.size
+        if agreement < MIN_AGREEMENT:
             return None
-        return z, fraction * (1.0 - spread / self.opts["max_spread_mm"])
+        return float(np.median(inliers)), fraction * agreement
 
 
 def _factory(options: dict[str, Any], ctx: PluginContext) -> StereoDepthEstimator:
