@@ -10,8 +10,12 @@ anatomical sizes give the scale a single camera lacks) on a model that is not de
 1. **Palm by PnP.** The wrist, the thumb's carpometacarpal joint and the four finger knuckles
    barely move against each other, so they are one rigid, non-collinear body (the thumb CMC
    also lies off the knuckles' plane). PnP of these six points (at least four seen) against
-   the model below gives the palm's pose; the model and its mirror image are both tried so a
-   left hand fits as well as a right one, and the lower reprojection error wins.
+   the model below gives the palm's pose (a left hand is the model's mirror image). A nearly
+   flat palm has two poses that reproject almost alike (IPPE gives both), and with
+   `hand = "any"` its mirror image fits too; every candidate is carried through step 2 and
+   the one whose digits reach their landmarks with the most natural bends wins (lowest
+   palm error² + digit strain). Telling it the tested hand (`hand = "right"`) removes the
+   mirror ambiguity, the largest source of gross errors.
 2. **Thumb and index by their bone lengths.** Each joint lies on the camera ray through its
    landmark, one phalanx length from the joint before it (a ray–sphere intersection), walking
    out from the thumb CMC and the index knuckle placed in step 1. Two depths usually fit:
@@ -95,6 +99,8 @@ OPTIONS = {
                                    "empty: use the intrinsics the source gives"),
     "hand_scale": Option(float, 1.0, f"subject's hand length / {HAND_LENGTH_MM:.0f} mm "
                                      "(wrist crease to middle fingertip)"),
+    "hand": Option(str, "any", "the hand being tested: right, left, or any (both are tried; "
+                               "a flat palm seen from afar can fit either, see docs)"),
     "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
     "tolerance_px": Option(float, 4.0, "palm RMS reprojection error at which quality halves"),
     "max_rms_px": Option(float, 15.0, "give no points when the palm fit is worse than this"),
@@ -118,66 +124,80 @@ class FingerPnP:
         self.camera = pnp_common.load_calibration(options["calibration"], ctx, NAME)
         scale = options["hand_scale"]
         right = {n: np.array(p) * scale for n, p in PALM_MM.items()}
-        self.palms = (right, {n: p * np.array([-1.0, 1.0, 1.0]) for n, p in right.items()})
+        left = {n: p * np.array([-1.0, 1.0, 1.0]) for n, p in right.items()}
+        if options["hand"] not in ("any", "right", "left"):
+            raise PluginError(f"{NAME}: hand must be right, left or any, not {options['hand']!r}")
+        self.palms = {"any": (right, left), "right": (right,), "left": (left,)}[options["hand"]]
 
     def estimate(self, keypoints: Keypoints2D, frame: Frame) -> Points3D:
         out = Points3D(t_ns=keypoints.t_ns, seq=keypoints.seq)
         camera = pnp_common.camera_for(frame, self.camera, NAME)
         seen = pnp_common.confident(keypoints, HAND_LANDMARKS, self.options["min_confidence"])
-        palm = self._palm_pose(seen, camera)
-        if palm is None:
+        best = None
+        for model, R, t, rms_px in self._palm_candidates(seen, camera):
+            placed, strain = self._place(model, R, t, rms_px, seen, keypoints, camera)
+            score = (rms_px / self.options["tolerance_px"]) ** 2 + strain
+            if best is None or score < best[0]:
+                best = (score, placed)
+        if best is None:
             return out
-        model, R, t, rms_px = palm
+        for name, (point, quality) in best[1].items():
+            label = pnp_common.output_name(name)
+            out.points[label] = Point3D(label, float(point[0]), float(point[1]),
+                                        float(point[2]), quality=float(quality))
+        return out
+
+    def _palm_candidates(self, seen, camera):
+        """(model, R, t, rms) for each palm pose worth judging: both hands, both tilts."""
+        names = [n for n in PALM_MM if n in seen]
+        if len(names) < MIN_PALM_POINTS:
+            return []
+        img = np.array([seen[n] for n in names])
+        planar = np.array([PALM_MM[n][2] == 0.0 for n in names])
+        out = []
+        for model in self.palms:
+            obj = np.array([model[n] for n in names])
+            for R, t, residuals in pnp_common.planar_pose_candidates(obj, img, planar, camera):
+                rms_px = float(np.sqrt(np.mean(residuals ** 2)))
+                if rms_px <= self.options["max_rms_px"]:
+                    out.append((model, R, t, rms_px))
+        return out
+
+    def _place(self, model, R, t, rms_px, seen, keypoints, camera):
+        """Seen palm points and digit joints for one palm pose, and how strained they were.
+
+        Strain adds, per joint, how far the ray missed its bone (as a fraction of the bone)
+        and how far outside a joint's range the bend had to go (per 10°): a wrong palm pose
+        shows as digits that cannot reach their landmarks or must bend backwards.
+        """
         palm_quality = pnp_common.fit_quality(rms_px, self.options["tolerance_px"])
-        placed = {n: R @ p + t for n, p in model.items()}
-        for name in model:
-            if name in seen:
-                self._put(out, name, placed[name], keypoints.get(name).confidence * palm_quality)
+        anchors = {n: R @ p + t for n, p in model.items()}
+        placed = {n: (anchors[n], keypoints.get(n).confidence * palm_quality)
+                  for n in model if n in seen}
+        strain = 0.0
         palmar = R @ np.array([0.0, 0.0, 1.0])  # the model's +z is out of the palm, mirrored or not
         for anchor, bones in CHAINS:
-            previous = placed[anchor]
-            direction = _unit(placed[anchor] - placed["wrist"])
+            previous = anchors[anchor]
+            direction = _unit(anchors[anchor] - anchors["wrist"])
             inside = _unit(palmar - (palmar @ direction) * direction)
             quality = palm_quality
             for joint, length_mm in bones:
                 if joint not in seen:
                     break
                 ray = _ray(seen[joint], camera)
-                point, fit = _on_ray_at(ray, previous, length_mm * self.options["hand_scale"],
-                                        direction, inside)
+                point, fit, beyond_deg = _on_ray_at(
+                    ray, previous, length_mm * self.options["hand_scale"], direction, inside)
                 if point is None:
+                    strain += 10.0
                     break
+                strain += (1.0 - fit) + beyond_deg / 10.0
                 quality *= keypoints.get(joint).confidence * fit
-                self._put(out, joint, point, quality)
+                placed[joint] = (point, quality)
                 direction = _unit(point - previous)
                 # keep "towards the palm" perpendicular to the bone as the digit curls
                 inside = _unit(inside - (inside @ direction) * direction)
                 previous = point
-        return out
-
-    def _palm_pose(self, seen, camera):
-        names = [n for n in PALM_MM if n in seen]
-        if len(names) < MIN_PALM_POINTS:
-            return None
-        img = np.array([seen[n] for n in names])
-        best = None
-        for model in self.palms:
-            pose = pnp_common.solve_pose(np.array([model[n] for n in names]), img, camera)
-            if pose is None:
-                continue
-            R, t, residuals = pose
-            rms_px = float(np.sqrt(np.mean(residuals ** 2)))
-            if best is None or rms_px < best[3]:
-                best = (model, R, t, rms_px)
-        if best is None or best[3] > self.options["max_rms_px"]:
-            return None
-        return best
-
-    @staticmethod
-    def _put(out: Points3D, name: str, p: np.ndarray, quality: float) -> None:
-        label = pnp_common.output_name(name)
-        out.points[label] = Point3D(label, float(p[0]), float(p[1]), float(p[2]),
-                                    quality=float(quality))
+        return placed, strain
 
 
 def _ray(pixel: np.ndarray, camera: pnp_common.Camera) -> np.ndarray:
@@ -186,9 +206,10 @@ def _ray(pixel: np.ndarray, camera: pnp_common.Camera) -> np.ndarray:
     return _unit(np.array([xy[0], xy[1], 1.0]))
 
 
-def _on_ray_at(ray: np.ndarray, previous: np.ndarray, length_mm: float,
-               direction: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray | None, float]:
-    """The point on `ray` one bone length from `previous`, and how well the length fitted.
+def _on_ray_at(ray: np.ndarray, previous: np.ndarray, length_mm: float, direction: np.ndarray,
+               inside: np.ndarray) -> tuple[np.ndarray | None, float, float]:
+    """The point on `ray` one bone length from `previous`, how well the length fitted, and
+    how many degrees its bend lies outside a joint's range.
 
     `direction` is the bone before, `inside` the unit vector across it towards the palm; of
     the two points that fit, the one whose flexion is possible and nearest a grasp's wins.
@@ -203,7 +224,7 @@ def _on_ray_at(ray: np.ndarray, previous: np.ndarray, length_mm: float,
         candidates, fit = [b - root, b + root], 1.0
     points = [s * ray for s in candidates if s > 0.0]
     if not points:
-        return None, 0.0
+        return None, 0.0, 0.0
     lo, hi = FLEXION_RANGE_DEG
 
     def implausibility(p: np.ndarray) -> tuple[float, float]:
@@ -211,7 +232,8 @@ def _on_ray_at(ray: np.ndarray, previous: np.ndarray, length_mm: float,
         flexion = float(np.degrees(np.arctan2(bone @ inside, bone @ direction)))
         return max(lo - flexion, flexion - hi, 0.0), abs(flexion - FLEXION_PRIOR_DEG)
 
-    return min(points, key=implausibility), fit
+    best = min(points, key=implausibility)
+    return best, fit, implausibility(best)[0]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

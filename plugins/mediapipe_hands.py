@@ -37,7 +37,7 @@ HANDS = ("any", "left", "right")
 _MEDIAPIPE_LABEL = {"left": "Right", "right": "Left"}
 
 OPTIONS = {
-    "model": Option(str, "full", "hand landmark model: lite or full (palm detector follows)"),
+    "model": Option(str, "lite", "palm and landmark models: lite (fast, as onnx-hands) or full"),
     "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; "
                                    "false runs palm detection on every frame"),
     "max_hands": Option(int, 2, "hands MediaPipe looks for; the detector reports one"),

@@ -105,22 +105,54 @@ def solve_pose(object_mm: np.ndarray, image_px: np.ndarray, camera: Camera
     pose is a poor start); Levenberg-Marquardt then polishes it. None when OpenCV finds no
     pose or puts the model behind the camera.
     """
-    obj = np.ascontiguousarray(object_mm, dtype=np.float64).reshape(-1, 1, 3)
-    img = np.ascontiguousarray(image_px, dtype=np.float64).reshape(-1, 1, 2)
+    obj, img = _as_cv(object_mm, image_px)
     try:
         ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
         return None
-    if not ok:
-        return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    return _refined(obj, img, camera, rvec, tvec) if ok else None
+
+
+def planar_pose_candidates(object_mm: np.ndarray, image_px: np.ndarray, planar: np.ndarray,
+                           camera: Camera) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Both poses a (nearly) flat model can take, each refined on all its points.
+
+    A flat patch seen from a distance has two poses that reproject almost alike (tilted
+    towards or away from the camera); the lower residual is not reliably the true one, so the
+    caller judges them with other evidence. `planar` marks the points on the model's z = 0
+    plane, which IPPE solves exactly.
+    """
+    obj, img = _as_cv(object_mm, image_px)
+    out = []
+    if int(planar.sum()) >= 4:
+        try:
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj[planar], img[planar], camera.K,
+                                                     camera.dist, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            n, rvecs, tvecs = 0, [], []
+        for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
+            pose = _refined(obj, img, camera, rvec, tvec)
+            if pose is not None:
+                out.append(pose)
+    pose = solve_pose(object_mm, image_px, camera)
+    if pose is not None:
+        out.append(pose)
+    return out
+
+
+def _as_cv(object_mm: np.ndarray, image_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return (np.ascontiguousarray(object_mm, dtype=np.float64).reshape(-1, 1, 3),
+            np.ascontiguousarray(image_px, dtype=np.float64).reshape(-1, 1, 2))
+
+
+def _refined(obj, img, camera, rvec, tvec):
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec.copy(), tvec.copy())
     R, _ = cv2.Rodrigues(rvec)
     t = tvec.reshape(3)
-    in_cam = object_mm @ R.T + t
-    if np.any(in_cam[:, 2] <= 0):
+    if np.any(obj.reshape(-1, 3) @ R.T[:, 2] + t[2] <= 0):
         return None
     projected, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
-    residuals = np.linalg.norm(projected.reshape(-1, 2) - image_px, axis=1)
+    residuals = np.linalg.norm(projected.reshape(-1, 2) - img.reshape(-1, 2), axis=1)
     return R, t, residuals
 
 

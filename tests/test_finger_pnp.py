@@ -69,6 +69,14 @@ def test_clinical_points_within_12_mm(provider, tmp_path, case):
     assert "middle_finger_tip" not in out.points
 
 
+def test_told_the_hand_it_fits_only_that_hand(provider, tmp_path):
+    kp, truth = scene(mirror=True)
+    left = make(provider, tmp_path, hand="left").estimate(kp, hs.frame())
+    assert max(errors(left, truth)[p] for p in ("wrist", "thumb_tip", "index_tip")) < 12.0
+    right = make(provider, tmp_path, hand="right").estimate(kp, hs.frame())
+    assert right.points == {} or max(errors(right, truth).values()) > 12.0
+
+
 def test_exact_pixels_give_the_exact_hand(provider, tmp_path):
     est = make(provider, tmp_path)
     kp, truth = scene(noise_px=0.0)
@@ -113,6 +121,8 @@ def test_quality_drops_along_the_chain_and_with_noise(provider, tmp_path):
 
 def test_bad_options_and_missing_calibration(provider, tmp_path):
     ctx = PluginContext(config_dir=tmp_path, data_dir=tmp_path)
+    with pytest.raises(PluginError, match="hand must be right, left or any"):
+        provider.create({"hand": "both"}, ctx)
     with pytest.raises(PluginError, match="hand_scale must be positive"):
         provider.create({"hand_scale": 0.0}, ctx)
     with pytest.raises(PluginError, match=r"calibration file .*camera\.json does not exist"):
