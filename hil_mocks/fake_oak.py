@@ -211,10 +211,16 @@ class Connection:
 
 
 class ScenarioDevice:
-    """The emulated camera on its bus, shared by every open so reconnects follow the script."""
+    """The emulated camera on its bus, shared by every open so reconnects follow the script.
 
-    def __init__(self, scenario: Scenario) -> None:
+    `images` paints what the camera sees (e.g. frames of `hil_mocks.synthetic_scene`);
+    by default the scenario's own seq-carrying pattern.
+    """
+
+    def __init__(self, scenario: Scenario,
+                 images: Callable[[ScenarioFrame], np.ndarray] | None = None) -> None:
         self.scenario = scenario
+        self.image = images or scenario.image
         self._lock = threading.Lock()
         self._next = 0
         self._failed_opens = 0
@@ -461,7 +467,8 @@ class FakeOakPipeline:
                 if not pacer.wait(f):
                     return
                 color = FakeImgFrame(seq=f.seq, t_ns=f.t_ns, device_t_ns=f.device_t_ns,
-                                     data=_colour_data(sc, f), frame_type=sc.frame_type, K=sc.K)
+                                     data=_colour_data(sc, self.device.image(f)),
+                                     frame_type=sc.frame_type, K=sc.K)
                 msg: Any = color
                 if sc.depth:
                     depth = FakeImgFrame(seq=f.seq, t_ns=f.t_ns, device_t_ns=f.device_t_ns,
@@ -500,9 +507,8 @@ class FakeOakPipeline:
                 "segment": self.connection.segment_index if self.connection else None}
 
 
-def _colour_data(sc: Scenario, f: ScenarioFrame) -> np.ndarray:
+def _colour_data(sc: Scenario, img: np.ndarray) -> np.ndarray:
     """What `getCvFrame()` returns: BGR, after an NV12 round trip when the scenario sends NV12."""
-    img = sc.image(f)
     if sc.frame_type == "NV12":
         import cv2
 
@@ -621,7 +627,7 @@ def _emitter_class(dai: Any) -> type:
             for f in conn.frames:
                 if not pacer.wait(f):
                     return
-                self.color.send(self._frame(f, sc.image(f), kind))
+                self.color.send(self._frame(f, self.owner.device.image(f), kind))
                 if sc.depth:
                     self.depth.send(self._frame(f, sc.depth_mm(f), dai.ImgFrame.Type.RAW16))
                 sent += 1

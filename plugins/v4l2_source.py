@@ -263,7 +263,7 @@ class FakeBackend:
             return None
         if not self._pacer.wait(frame):
             return None
-        return Capture(image=self.device.scenario.image(frame), t_host_ns=frame.arrival_t_ns,
+        return Capture(image=self.device.image(frame), t_host_ns=frame.arrival_t_ns,
                        t_buf_ns=frame.t_ns)
 
     def close(self) -> None:
