@@ -3,42 +3,17 @@
 from __future__ import annotations
 
 import statistics
-import threading
 import time
-from pathlib import Path
 
 import pytest
 
-from edge_agent.types import PluginContext, PluginError
+from edge_agent.types import PluginError
 from hil_mocks.trigger_box import WRAP, TriggerBox
-
-
-class Sink:
-    """A PluginContext whose emit_* collect what the device reports."""
-
-    def __init__(self) -> None:
-        self.events, self.pairs, self.samples = [], [], []
-        self.lock = threading.Lock()
-        self.ctx = PluginContext(config_dir=Path("."), data_dir=Path("."),
-                                 emit_event=self.events.append,
-                                 emit_sample=self.samples.append,
-                                 emit_clock_pair=self.pairs.append)
-
-    def kinds(self, *kinds: str):
-        return [e for e in list(self.events) if e.kind in kinds]
+from serial_sink import Sink, wait_for
 
 
 def make_trigger(host, port: str, sink: Sink, **options):
     return host.get("trigger", "serial-trigger").create({"port": port, **options}, sink.ctx)
-
-
-def wait_for(predicate, timeout_s: float) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 def timing_errors_us(box: TriggerBox, sink: Sink):
