@@ -1,0 +1,246 @@
+"""`onnx-hands`: MediaPipe Hands' own models on onnxruntime, the default learned detector.
+
+The palm detector and hand-landmark model (lite or full) are MediaPipe's, converted to ONNX by
+`edge-agent models provision`; the pipeline around them is MediaPipe's too, re-implemented in
+`onnx_hands_geometry.py`: letterboxed palm detection with SSD anchors and weighted NMS,
+palm → rotated hand ROI, a 224 px affine crop, landmark projection back to the image,
+handedness, metric world landmarks, and tracking, where the last frame's landmarks give the next
+ROI and the palm detector runs only when a hand is lost or its presence score drops.
+
+Why not mediapipe itself: on a 2-core clinic box it pulls in its own graph runtime and OpenCV
+build, and a fixed number of threads; here each model is one onnxruntime session with one
+intra-op thread by default, so detector and recorder do not fight over the cores.
+
+Conventions match `mediapipe-hands` so the two can be swapped: keypoints are named as
+`types.HAND_LANDMARKS` (`index_finger_tip` answers to `index_tip` too), pixel centres are
+integers (DESIGN §4: `u_px = x * width - 0.5`), a point that MediaPipe extrapolates beyond the
+image gets confidence 0, and `hand` names the subject's hand in an unmirrored camera image
+(MediaPipe labels as if the image were a mirrored selfie). Other points carry the hand presence
+score as their confidence.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from edge_agent.hookspecs import hookimpl
+from edge_agent.plugins import Option
+from edge_agent.types import HAND_LANDMARKS, Frame, Keypoint2D, Keypoints2D, PluginError
+
+from . import onnx_hands_geometry as geo
+
+MODELS = ("lite", "full")
+HANDS = ("any", "left", "right")
+#: MediaPipe's handedness model answers "is this the left hand of a mirrored image?"; in an
+#: unmirrored image that is the subject's right hand.
+_SIDE_OF_LEFT_SCORE = ("left", "right")  # (score < 0.5, score ≥ 0.5)
+
+OPTIONS = {
+    "model": Option(str, "lite", "palm and landmark models: lite (fast) or full"),
+    "max_hands": Option(int, 1, "hands tracked at once; the one reported is chosen by `hand`"),
+    "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; false "
+                                   "runs palm detection on every frame"),
+    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
+    "min_tracking_confidence": Option(float, 0.5, "hand presence threshold: below it the hand "
+                                                  "is dropped and palm detection runs again"),
+    "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session"),
+    "hand": Option(str, "any", "which hand to report: any (the largest), left or right (the "
+                               "subject's, camera image not mirrored)"),
+}
+
+
+def _model_files(model: str) -> tuple[str, str]:
+    return f"palm_detection_{model}.onnx", f"hand_landmark_{model}.onnx"
+
+
+def unavailable_reason() -> str | None:
+    """Why the detector cannot run here, found without loading any model."""
+    if importlib.util.find_spec("onnxruntime") is None:
+        return "needs onnxruntime: pip install onnxruntime"
+    from edge_agent import models
+
+    missing = models.missing([f for m in MODELS for f in _model_files(m)])
+    if missing:
+        return (f"run edge-agent models provision (missing in {models.data_dir()}: "
+                f"{', '.join(missing)})")
+    return None
+
+
+@hookimpl
+def register_detectors(register):
+    register("onnx-hands", OnnxHands, options=OPTIONS,
+             summary="MediaPipe Hands models on onnxruntime, with MediaPipe's tracking",
+             unavailable=unavailable_reason(), provides={"landmarks21", "world_landmarks"})
+
+
+@dataclass
+class Hand:
+    """One hand found in a frame, in MediaPipe image px."""
+
+    landmarks: np.ndarray  # (21, 2) px
+    world_m: np.ndarray  # (21, 3) metres, hand-centred
+    presence: float
+    left_score: float  # MediaPipe's "Left" probability (mirrored-image convention)
+    roi: geo.Roi  # the crop the landmarks came from
+    next_roi: geo.Roi  # where to look in the next frame
+
+    @property
+    def side(self) -> str:
+        return _SIDE_OF_LEFT_SCORE[self.left_score >= 0.5]
+
+
+class OnnxHands:
+    """One palm-detector and one landmark session; keeps the ROIs it is tracking."""
+
+    def __init__(self, options: dict[str, Any], ctx: Any = None) -> None:
+        _check(options)
+        reason = unavailable_reason()
+        if reason:
+            raise PluginError(f"onnx-hands: {reason}")
+        import onnxruntime as ort
+
+        from edge_agent import models
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = options["intra_op_threads"]
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        palm_file, landmark_file = _model_files(options["model"])
+        try:
+            self._palm = ort.InferenceSession(str(models.model_path(palm_file)), so,
+                                              providers=["CPUExecutionProvider"])
+            self._landmark = ort.InferenceSession(str(models.model_path(landmark_file)), so,
+                                                  providers=["CPUExecutionProvider"])
+        except models.ModelMissing as exc:
+            raise PluginError(f"onnx-hands: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - a corrupt file must say which and what to do
+            raise PluginError(f"onnx-hands: cannot load {palm_file}/{landmark_file} "
+                              f"({exc}); run edge-agent models provision --force") from None
+        self.max_hands = options["max_hands"]
+        self.tracking = options["tracking"]
+        self.min_detection = options["min_detection_confidence"]
+        self.min_presence = options["min_tracking_confidence"]
+        self.hand = options["hand"]
+        self._anchors = geo.ssd_anchor_centres()
+        self._tracked: list[geo.Roi] = []
+        self._shape: tuple[int, int] | None = None
+        #: palm detector runs so far; tests and the benchmark read it
+        self.palm_runs = 0
+
+    # -- the detector protocol -------------------------------------------------------------
+
+    def detect(self, frame: Frame) -> Keypoints2D:
+        image = frame.image
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise PluginError(f"onnx-hands: expected an H×W×3 uint8 BGR image, got "
+                              f"{image.dtype} {image.shape}")
+        hands = self.hands(image)
+        out = Keypoints2D(t_ns=frame.t_ns, seq=frame.seq)
+        chosen = pick_hand(hands, self.hand)
+        if chosen is None:
+            return out
+        height, width = image.shape[:2]
+        for name, (x, y) in zip(HAND_LANDMARKS, chosen.landmarks):
+            u, v = float(x) - 0.5, float(y) - 0.5
+            inside = -0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5
+            out.points[name] = Keypoint2D(name, u, v, chosen.presence if inside else 0.0)
+        out.world_mm = {name: (float(p[0] * 1e3), float(p[1] * 1e3), float(p[2] * 1e3))
+                        for name, p in zip(HAND_LANDMARKS, chosen.world_m)}
+        return out
+
+    def close(self) -> None:
+        self._tracked = []
+
+    def reset(self) -> None:
+        """Forget the tracked hands (a new clip or a cut)."""
+        self._tracked = []
+
+    # -- the pipeline ----------------------------------------------------------------------
+
+    def hands(self, image: np.ndarray) -> list[Hand]:
+        """Every hand in a BGR image, tracking across calls when `tracking` is on."""
+        shape = image.shape[:2]
+        if shape != self._shape:
+            self._tracked, self._shape = [], shape
+        rois = list(self._tracked) if self.tracking else []
+        if len(rois) < self.max_hands:
+            for candidate in self.palm_rois(image):
+                # a tracked hand wins over a new detection of the same hand
+                if all(geo.roi_iou(candidate, r) <= 0.5 for r in rois):
+                    rois.append(candidate)
+            rois = rois[:self.max_hands]
+        found = [h for h in (self.landmarks(image, roi) for roi in rois) if h is not None]
+        self._tracked = [h.next_roi for h in found] if self.tracking else []
+        return found
+
+    def palm_rois(self, image: np.ndarray) -> list[geo.Roi]:
+        """Palm detection on the letterboxed image → hand ROIs, best first."""
+        self.palm_runs += 1
+        height, width = image.shape[:2]
+        box = geo.letterbox_roi(width, height)
+        tensor = _crop(image, box, geo.PALM_INPUT_PX, cv2.BORDER_CONSTANT)
+        regressors, logits = self._palm.run(None, {"input": tensor})
+        boxes, keypoints, scores = geo.decode_palms(regressors[0], logits[0], self._anchors,
+                                                    self.min_detection)
+        rois = []
+        for merged, kps, score in geo.weighted_nms(boxes, keypoints, scores,
+                                                   max_out=self.max_hands):
+            centre = geo.tensor_to_image(merged[None, :2], box)[0]
+            palm = geo.Palm(score, np.array([centre[0], centre[1], merged[2] * box.w,
+                                             merged[3] * box.h]),
+                            geo.tensor_to_image(kps, box))
+            rois.append(geo.palm_roi(palm))
+        return rois
+
+    def landmarks(self, image: np.ndarray, roi: geo.Roi) -> Hand | None:
+        """The landmark model on one ROI; None when the hand presence is below threshold."""
+        tensor = _crop(image, roi, geo.LANDMARK_INPUT_PX, cv2.BORDER_REPLICATE)
+        raw, presence, left, world = self._landmark.run(None, {"input": tensor})
+        presence = float(presence.reshape(-1)[0])
+        if presence < self.min_presence:
+            return None
+        xy = geo.tensor_to_image(raw.reshape(21, 3)[:, :2] / geo.LANDMARK_INPUT_PX, roi)
+        return Hand(landmarks=xy,
+                    world_m=geo.rotate_world(world.reshape(21, 3).astype(np.float64),
+                                             roi.rotation),
+                    presence=presence, left_score=float(left.reshape(-1)[0]), roi=roi,
+                    next_roi=geo.landmarks_roi(xy))
+
+
+def _crop(image: np.ndarray, roi: geo.Roi, size: int, border: int) -> np.ndarray:
+    """The (1, size, size, 3) RGB float tensor in [0, 1] of `roi`, as ImageToTensor makes it."""
+    patch = cv2.warpAffine(image, geo.crop_matrix(roi, size), (size, size),
+                           flags=cv2.INTER_LINEAR, borderMode=border, borderValue=(0, 0, 0))
+    rgb = cv2.cvtColor(patch, cv2.COLOR_BGR2RGB)
+    return (rgb.astype(np.float32) * np.float32(1.0 / 255.0))[None]
+
+
+def pick_hand(hands: list[Hand], which: str) -> Hand | None:
+    """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
+    if which != "any":
+        hands = [h for h in hands if h.side == which]
+    if not hands:
+        return None
+    return max(hands, key=lambda h: float(np.prod(np.ptp(h.landmarks, axis=0))))
+
+
+def _check(options: dict[str, Any]) -> None:
+    if options["model"] not in MODELS:
+        raise PluginError(f"onnx-hands: model must be one of {', '.join(MODELS)}, "
+                          f"not {options['model']!r}")
+    if options["hand"] not in HANDS:
+        raise PluginError(f"onnx-hands: hand must be one of {', '.join(HANDS)}, "
+                          f"not {options['hand']!r}")
+    if options["max_hands"] < 1:
+        raise PluginError("onnx-hands: max_hands must be at least 1")
+    if options["intra_op_threads"] < 1:
+        raise PluginError("onnx-hands: intra_op_threads must be at least 1")
+    for key in ("min_detection_confidence", "min_tracking_confidence"):
+        if not 0.0 <= options[key] <= 1.0:
+            raise PluginError(f"onnx-hands: {key} must be within [0, 1]")
