@@ -63,8 +63,23 @@ def test_the_environment_is_left_unchanged(example_target):
     assert EXAMPLE_MODULE not in sys.modules
 
 
-def _raw(detector, estimator):
-    return {"detector": {"plugin": detector}, "estimator": {"plugin": estimator}}
+_SAMPLE = {str: "camera.json", int: 1, float: 1.0, bool: True, list: [], dict: {}}
+
+
+def _required(host, kind, name):
+    """Values for the options a provider requires, so only the pairing is being tested."""
+    out = {}
+    for key, opt in host.get(kind, name).options.items():
+        if opt.required:
+            t = opt.type[0] if isinstance(opt.type, tuple) else opt.type
+            out[key] = _SAMPLE[t]
+    return out
+
+
+def _raw(detector, estimator, host=None):
+    det = _required(host, "detector", detector) if host else {}
+    est = _required(host, "estimator", estimator) if host else {}
+    return {"detector": {"plugin": detector, **det}, "estimator": {"plugin": estimator, **est}}
 
 
 def test_every_compatible_pair_parses_every_other_names_both(host):
@@ -76,12 +91,12 @@ def test_every_compatible_pair_parses_every_other_names_both(host):
         needs = host.get("estimator", est).requires
         gives = host.get("detector", det).provides
         if needs <= gives:
-            cfg = config.parse(_raw(det, est), host)
+            cfg = config.parse(_raw(det, est, host), host)
             assert (cfg.detector.plugin, cfg.estimator.plugin) == (det, est)
             n_ok += 1
         else:
             with pytest.raises(ConfigError) as err:
-                config.parse(_raw(det, est), host)
+                config.parse(_raw(det, est, host), host)
             assert repr(det) in str(err.value) and repr(est) in str(err.value)
     assert n_ok >= 3
 
