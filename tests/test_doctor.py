@@ -156,3 +156,18 @@ def test_bad_config_is_exit_2(tmp_path, cli_host):
     res = run("doctor", "--config", cfg)
     assert res.exit_code == 2
     assert "unknown key 'fsp'" in res.stderr
+
+
+def test_shipped_example_config_is_valid(host):
+    import tomllib
+    from pathlib import Path
+
+    from edge_agent import config as config_mod
+
+    deploy = Path(__file__).resolve().parent.parent / "deploy"
+    raw = tomllib.loads((deploy / "config.example.toml").read_text())
+    for kind in ("detector", "estimator"):
+        if raw[kind]["plugin"] not in host.providers[kind]:
+            pytest.skip(f"{kind} {raw[kind]['plugin']} is not installed here")
+    cfg = config_mod.parse(raw, host, base_dir=deploy)
+    assert cfg.source.plugin == "v4l2" and cfg.triggers and cfg.trackers

@@ -326,14 +326,16 @@ def test_emulated_webcam_through_the_plugin_host(host):
 @pytest.mark.hil
 def test_hil_real_webcam_negotiates_and_stamps_on_the_monotonic_clock():
     """EDGE_AGENT_HIL_V4L2 = the webcam (/dev/v4l/by-id/... or /dev/videoN);
-    EDGE_AGENT_HIL_V4L2_MODE = WxH@FPS it supports (default 640x480@30)."""
+    EDGE_AGENT_HIL_V4L2_MODE = WxH@FPS it supports (default 640x480@30);
+    EDGE_AGENT_HIL_V4L2_FOURCC = its pixel format for that mode (default MJPG)."""
     device = os.environ.get("EDGE_AGENT_HIL_V4L2")
     if not device:
         pytest.skip("set EDGE_AGENT_HIL_V4L2 to a webcam device")
     size, fps = os.environ.get("EDGE_AGENT_HIL_V4L2_MODE", "640x480@30").split("@")
     width, height = (int(x) for x in size.split("x"))
+    fourcc = os.environ.get("EDGE_AGENT_HIL_V4L2_FOURCC", "MJPG")
     src = vs._factory(_opts(device=device, width=width, height=height, fps=float(fps),
-                            buffers=2), _ctx())
+                            fourcc=fourcc, buffers=2), _ctx())
     src.open()
     try:
         frames = []
