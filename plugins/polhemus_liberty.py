@@ -1,0 +1,297 @@
+"""`polhemus-liberty`: Polhemus Liberty / Patriot in binary continuous mode (PROTOCOLS §1.4).
+
+Setup, never trusting what an earlier session left: `P` (leave continuous mode), flush, `F1`
+(binary), `U1` (centimetres), `O*,9,11,2,7` (frame count, distortion, position, quaternion:
+a 36-byte body), `C` (continuous). The tracker does not acknowledge these, so the setup waits
+for the first valid record and fails with a clear message if none comes.
+
+The records have no checksum, so the parser trusts nothing it has not checked: the preamble
+(`LY`, `PA` or `LU`), the station (one of the configured sensors), the initiating command
+(`C` or `P`), the body size (exactly what the output list gives) and plausible values (finite,
+within 10 m, a unit quaternion). A record that was cut short shows up as another record's
+header inside its body, and the parser resynchronises there; garbage is skipped up to the next
+preamble. Each kind of fault is counted in `stats` and logged once.
+
+Timing: the frame count (item 9, at `frame_rate_hz`) is the device clock; (frame, read time of
+the frame's first record) pairs go through the same `ClockFit` as the trigger box's counter.
+Positions are converted from cm to mm; `quality` is the distortion level (0 none, 1 minor,
+2 significant).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from edge_agent.clock import ClockFit, Unwrapper
+from edge_agent.hookspecs import hookimpl
+from edge_agent.plugins import Option
+from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
+
+from .serial_common import DeviceLost, ProtocolError, SerialDevice, serial_options
+
+PREAMBLES = (b"LY", b"PA", b"LU")
+OUTPUT_LIST = "O*,9,11,2,7"
+BODY = struct.Struct("<II3f4f")  # frame count, distortion, x y z (cm), qw qx qy qz
+HEADER = 8
+CM_TO_MM = 10.0
+MAX_POSITION_CM = 1000.0
+#: Seconds without a valid record, while streaming, after which the tracker counts as gone.
+SILENCE_S = 2.0
+
+
+@dataclass(slots=True)
+class Record:
+    station: int
+    command: int
+    error: int
+    frame: int
+    distortion: int
+    x_cm: float
+    y_cm: float
+    z_cm: float
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    t_ns: int  # host time of the read that completed the record
+
+
+class LibertyParser:
+    """Binary record stream → `Record`s, resynchronising on the preamble.
+
+    `feed(data, t_ns)` takes the bytes of one read and the host time right after it; each
+    record carries the time of the read that delivered its last byte. Faults are reported to
+    `fault(kind, detail, n=1)`.
+    """
+
+    def __init__(self, stations: set[int] | None, fault: Any, body: struct.Struct = BODY) -> None:
+        self.stations = stations
+        self.body = body
+        self.fault = fault
+        self._buf = bytearray()
+        self._start = 0  # stream position of _buf[0]
+        self._reads: deque[tuple[int, int]] = deque()  # (stream end position, t_ns) per read
+
+    def _header_ok(self, at: int) -> bool | None:
+        """Does a plausible header start at `at`? None when too few bytes to tell."""
+        b = self._buf
+        if b[at:at + 2] not in PREAMBLES:
+            return False
+        checks = (
+            (2, lambda v: 1 <= v <= 16 and (self.stations is None or v in self.stations)),
+            (3, lambda v: v in (ord("C"), ord("P"))),
+        )
+        for offset, ok in checks:
+            if at + offset >= len(b):
+                return None
+            if not ok(b[at + offset]):
+                return False
+        if at + HEADER > len(b):
+            return None
+        return struct.unpack_from("<H", b, at + 6)[0] == self.body.size
+
+    def feed(self, data: bytes, t_ns: int) -> list[Record]:
+        self._buf += data
+        self._reads.append((self._start + len(self._buf), t_ns))
+        out: list[Record] = []
+        while True:
+            start = self._find_preamble(0)
+            if start < 0:
+                keep = 1 if self._buf[-1:] in (b"L", b"P") else 0
+                self._skip(len(self._buf) - keep, "garbage")
+                break
+            self._skip(start, "garbage")
+            ok = self._header_ok(0)
+            if ok is None:
+                break
+            if not ok:
+                self.fault("bad_header", bytes(self._buf[:HEADER]))
+                self._drop(2)
+                continue
+            end = HEADER + self.body.size
+            if len(self._buf) < end:
+                break
+            # A record cut short: the next header begins inside this one's body.
+            cut = self._inner_header(end)
+            if cut is None:
+                break  # a preamble near the end: wait for the bytes that settle it
+            if cut > 0:
+                self.fault("truncated_record", f"{cut} of {end} bytes")
+                self._drop(cut)
+                continue
+            record = self._parse(end)
+            self._drop(end)
+            if record is not None:
+                out.append(record)
+        self._forget_reads()
+        return out
+
+    def _find_preamble(self, frm: int) -> int:
+        hits = [i for i in (self._buf.find(p, frm) for p in PREAMBLES) if i >= 0]
+        return min(hits) if hits else -1
+
+    def _inner_header(self, end: int) -> int | None:
+        """Offset of a plausible header inside the candidate record, 0 if none, None if unsure."""
+        if self._buf[end:end + 2] in PREAMBLES and self._header_ok(end):
+            return 0  # the next record starts exactly where this one should end
+        at = 2
+        while (at := self._find_preamble(at)) >= 0 and at < end:
+            ok = self._header_ok(at)
+            if ok:
+                return at
+            if ok is None:
+                return None
+            at += 1
+        return 0
+
+    def _parse(self, end: int) -> Record | None:
+        b = self._buf
+        station, command, error = b[2], b[3], b[4]
+        values = self.body.unpack_from(b, HEADER)
+        frame, distortion, x, y, z, qw, qx, qy, qz = values
+        if error:
+            self.fault("device_error", f"station {station} error 0x{error:02X}")
+            return None
+        floats = (x, y, z, qw, qx, qy, qz)
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) if all(map(math.isfinite, floats)) else 0
+        if abs(norm - 1) > 0.01 or max(abs(x), abs(y), abs(z)) > MAX_POSITION_CM or distortion > 2:
+            self.fault("implausible_record", f"station {station} frame {frame}")
+            return None
+        pos = self._start + end - 1
+        t_ns = next(t for stop, t in self._reads if stop > pos)
+        return Record(station, command, error, frame, distortion, x, y, z, qw, qx, qy, qz, t_ns)
+
+    def _skip(self, n: int, kind: str) -> None:
+        if n > 0:
+            self.fault(kind, bytes(self._buf[: min(n, 16)]), n=n)
+            self._drop(n)
+
+    def _drop(self, n: int) -> None:
+        del self._buf[:n]
+        self._start += n
+
+    def _forget_reads(self) -> None:
+        while len(self._reads) > 1 and self._reads[0][0] <= self._start:
+            self._reads.popleft()
+
+
+class PolhemusLiberty(SerialDevice):
+    plugin_name = "polhemus-liberty"
+
+    def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
+        super().__init__(options, ctx)
+        self.sensors = {str(k): str(v) for k, v in options["sensors"].items()}
+        try:
+            stations = {int(k) for k in self.sensors}
+        except ValueError:
+            raise PluginError(f"{self.source}: sensors keys must be station numbers such as "
+                              f"\"1\", got {sorted(self.sensors)}") from None
+        if any(not 1 <= s <= 16 for s in stations):
+            raise PluginError(f"{self.source}: station numbers run from 1 to 16")
+        self.stations = stations or None
+        self.frame_rate_hz: float = options["frame_rate_hz"]
+        if self.frame_rate_hz <= 0:
+            raise PluginError(f"{self.source}: frame_rate_hz must be positive")
+        self.fit = ClockFit(1e9 / self.frame_rate_hz, window_s=options["clock_window_s"])
+        self.unwrapper = Unwrapper(32, self.frame_rate_hz)
+        self._parser = LibertyParser(self.stations, self.fault)
+        self._frame = -1
+        self._last_by_station: dict[int, int] = {}
+
+    def _setup(self, ser: Any) -> None:
+        ser.write(b"P")
+        time.sleep(0.1)
+        ser.reset_input_buffer()
+        for command in ("F1", "U1", OUTPUT_LIST, "C"):
+            ser.write(command.encode() + b"\r")
+        self._parser = LibertyParser(self.stations, self.fault)
+        n_stations = len(self.stations) if self.stations else 1
+        needed = self.frame_rate_hz * n_stations * (HEADER + BODY.size) * 10
+        if needed > self.baudrate:
+            self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
+                          "but on RS-232 frames will back up", self.source, needed, self.baudrate)
+        deadline = time.monotonic() + SILENCE_S
+        while time.monotonic() < deadline:
+            data = ser.read(ser.in_waiting or 1)
+            if data:
+                records = self._parser.feed(data, time.monotonic_ns())
+                if records:
+                    for r in records:
+                        self._record(r)
+                    return
+        raise ProtocolError(f"no Liberty records within {SILENCE_S:.0f} s after F1, U1, "
+                            f"{OUTPUT_LIST}, C")
+
+    def _teardown(self, ser: Any) -> None:
+        ser.write(b"P")
+
+    def _on_reconnect(self) -> None:
+        self.fit.reset()
+        self.unwrapper.reset()
+        self._frame = -1
+        self._last_by_station.clear()
+
+    def _loop(self, ser: Any) -> None:
+        last_record = time.monotonic()
+        while not self._stop.is_set():
+            data = ser.read(ser.in_waiting or 1)
+            t = time.monotonic_ns()
+            if data:
+                records = self._parser.feed(data, t)
+                if records:
+                    last_record = time.monotonic()
+                for r in records:
+                    self._record(r)
+            if time.monotonic() - last_record > SILENCE_S:
+                raise DeviceLost(f"no valid record for {SILENCE_S:.0f} s")
+
+    def _record(self, r: Record) -> None:
+        frame = self.unwrapper.unwrap(r.frame, r.t_ns)
+        if frame > self._frame:
+            if self._frame >= 0 and frame > self._frame + 1:
+                self.fault("dropped_frames", f"{self._frame} -> {frame}", n=frame - self._frame - 1)
+            self._frame = frame
+            self._stats["frames"] += 1
+            self.fit.add(frame, r.t_ns)
+            self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(frame), r.t_ns, "read"))
+        elif frame <= self._last_by_station.get(r.station, -1):
+            self.fault("repeated_frame", f"station {r.station} frame {frame}")
+            return
+        self._last_by_station[r.station] = frame
+        name = self.sensors.get(str(r.station), str(r.station))
+        t_ns = min(self.fit.to_host(frame), r.t_ns)
+        self._stats["samples"] += 1
+        self.ctx.emit_sample(TrackerSample(
+            name, t_ns, frame, r.x_cm * CM_TO_MM, r.y_cm * CM_TO_MM, r.z_cm * CM_TO_MM,
+            r.qw, r.qx, r.qy, r.qz, float(r.distortion), 0))
+
+
+def _factory(options: dict[str, Any], ctx: PluginContext) -> PolhemusLiberty:
+    return PolhemusLiberty(options, ctx)
+
+
+@hookimpl
+def register_trackers(register):
+    register(
+        "polhemus-liberty", _factory,
+        options={
+            **serial_options(115200),
+            "sensors": Option(dict, {}, 'station → keypoint, e.g. { "1" = "thumb_tip" }'),
+            "frame_rate_hz": Option(float, 240.0, "the tracker's update rate"),
+            "clock_window_s": Option(float, 300.0,
+                                     "frame-clock history the clock fit uses, in seconds"),
+        },
+        summary="Polhemus Liberty/Patriot EM tracker (binary continuous mode)",
+        unavailable=_unavailable(),
+    )
+
+
+def _unavailable() -> str | None:
+    import importlib.util
+
+    return None if importlib.util.find_spec("serial") else "pyserial is not installed"
