@@ -1,8 +1,8 @@
-"""Trial video files: MJPG AVI plus a `frame,t_ns` CSV beside it (DESIGN §3).
+"""Trial video files: Motion-JPEG AVI plus a `frame,t_ns` CSV beside it (DESIGN §3).
 
-Encoding runs in its own thread (OpenCV releases the GIL) so the recorder's loop never waits
-for it. The CSV is flushed with every batch of frames so a killed process keeps the
-timestamps of every frame that reached the file.
+Encoding runs in its own thread (JPEG encoding releases the GIL) so the recorder's loop never
+waits for it. Video header and CSV are synced whenever the queue runs empty, so a killed
+process leaves a playable video and the timestamps of every frame in it.
 """
 
 from __future__ import annotations
@@ -12,8 +12,9 @@ import queue
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
+
+from .avi import MjpegAviWriter
 
 log = logging.getLogger(__name__)
 
@@ -49,20 +50,21 @@ class VideoSink:
                     image, index, t_ns = item
                     if writer is None:
                         h, w = image.shape[:2]
-                        writer = cv2.VideoWriter(str(self.video_path),
-                                                 cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
-                        if not writer.isOpened():
-                            raise OSError(f"cannot write video {self.video_path}")
+                        writer = MjpegAviWriter(self.video_path, self.fps, w, h)
                     writer.write(image)
                     csv.write(f"{index},{t_ns}\n")
                     self.n_written += 1
                     if self._q.empty():
+                        writer.sync()
                         csv.flush()
-        except OSError as exc:
+        except (OSError, ValueError) as exc:
             self.error = str(exc)
             log.error("video %s: %s", self.video_path, exc)
             while self._q.get() is not None:  # keep draining so the recorder never blocks
                 pass
         finally:
             if writer is not None:
-                writer.release()
+                try:
+                    writer.close()
+                except OSError as exc:
+                    self.error = self.error or str(exc)

@@ -1,0 +1,71 @@
+import shutil
+
+import cv2
+import numpy as np
+
+from edge_agent.avi import MjpegAviWriter
+from edge_agent.video import VideoSink
+
+
+def frames(n, w=160, h=120):
+    out = []
+    for i in range(n):
+        img = np.zeros((h, w, 3), np.uint8)
+        cv2.circle(img, (10 + 4 * i, 60), 8, (0, 0, 255), -1)
+        out.append(img)
+    return out
+
+
+def read_all(path):
+    cap = cv2.VideoCapture(str(path))
+    got = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        got.append(img)
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    cap.release()
+    return got, fps
+
+
+def test_avi_round_trip_through_opencv(tmp_path):
+    src = frames(30)
+    w = MjpegAviWriter(tmp_path / "a.avi", 60.0, 160, 120)
+    for f in src:
+        w.write(f)
+    w.close()
+    got, fps = read_all(tmp_path / "a.avi")
+    assert len(got) == 30 and fps == 60.0
+    for a, b in zip(src, got):
+        assert np.abs(a.astype(int) - b.astype(int)).mean() < 2.0
+
+
+def test_synced_file_without_close_is_still_readable(tmp_path):
+    w = MjpegAviWriter(tmp_path / "cut.avi", 30.0, 160, 120)
+    for f in frames(12):
+        w.write(f)
+    w.sync()
+    shutil.copy(tmp_path / "cut.avi", tmp_path / "copy.avi")  # as a killed process leaves it
+    got, _ = read_all(tmp_path / "copy.avi")
+    assert len(got) == 12
+    w.close()
+
+
+def test_video_sink_writes_video_and_timestamps(tmp_path):
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.timestamps.csv", 50.0)
+    for i, f in enumerate(frames(10)):
+        sink.write(f, i, 1_000_000 * i)
+    sink.close()
+    assert sink.error is None
+    assert (tmp_path / "t.timestamps.csv").read_text().splitlines()[:3] == ["frame,t_ns", "0,0", "1,1000000"]
+    assert len(read_all(tmp_path / "t.avi")[0]) == 10
+
+
+def test_video_sink_reports_a_size_change_without_blocking(tmp_path):
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
+    sink.write(frames(1)[0], 0, 0)
+    sink.write(np.zeros((10, 10, 3), np.uint8), 1, 1)
+    sink.write(frames(1)[0], 2, 2)
+    sink.close()
+    assert "frame is 10x10" in sink.error
