@@ -4,9 +4,10 @@ The weights are MediaPipe's palm-detection and hand-landmark models (Apache-2.0)
 committed to this repository and a detector never downloads anything: `edge-agent models
 provision` takes the tflite files out of a `mediapipe` wheel, checks them against the sha256
 constants in `provision.py`, converts them to ONNX with our own converter and writes them,
-with a manifest, to the models directory (`$EDGE_AGENT_DATA_DIR`, else
-`$XDG_DATA_HOME/edge-agent/models`, i.e. `~/.local/share/edge-agent/models`). Everything here only *locates* files; provisioning lives in
-`provision.py` so importing this package stays cheap for a plugin deciding if it is available.
+with a manifest, to the models directory: `$EDGE_AGENT_DATA_DIR`, else
+`$XDG_DATA_HOME/edge-agent/models`, i.e. `~/.local/share/edge-agent/models`. This module only
+*locates* files (provisioning lives in `provision.py`), so a plugin deciding whether it is
+available imports nothing heavy.
 """
 
 from __future__ import annotations

@@ -218,7 +218,10 @@ def _from_wheel(path: Path) -> dict[str, bytes]:
 
 def _from_installed() -> tuple[dict[str, bytes], str] | None:
     """The models from an installed mediapipe's package folder, if it still ships them."""
-    spec = importlib.util.find_spec("mediapipe")
+    try:
+        spec = importlib.util.find_spec("mediapipe")
+    except (ImportError, ValueError):  # a half-removed install: treat as absent
+        return None
     if spec is None or not spec.submodule_search_locations:
         return None
     for root in spec.submodule_search_locations:

@@ -1,0 +1,165 @@
+"""Detector latency at 640×480: onnx-hands (lite/full × every-frame/tracking), MediaPipe, markers.
+
+All detectors see the same frames in the same run: a real hand photo (640×480, from Debian's
+opencv-doc, see tests/data/hands/README.md) sliding and turning slowly across the frame, so
+tracking has something to follow. Rounds are interleaved (each detector runs the whole clip
+once per round, in turn) so that load from other processes spreads over all of them.
+
+Each row is compared with MediaPipe's own time on the same frames: `onnx-hands` against
+`mediapipe-hands` with the same model and mode, `color-markers` against MediaPipe lite in
+tracking mode. Without mediapipe installed, the ratios are to `onnx-hands` lite with palm
+detection on every frame, and the output says so.
+
+    python benchmarks/bench_detectors.py
+    python benchmarks/bench_detectors.py --rounds 10 --threads 1,2 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge_agent.plugins import PluginUnavailable, default_host
+from edge_agent.types import Frame, PluginContext
+
+PHOTO = Path(__file__).resolve().parent.parent / "tests" / "data" / "hands" / "hand_side_src.jpg"
+WIDTH, HEIGHT = 640, 480
+
+
+def clip(n: int) -> list[np.ndarray]:
+    """`n` frames of the hand photo moving a few px and turning a little per frame."""
+    image = cv2.imread(str(PHOTO))
+    if image is None:
+        sys.exit(f"bench_detectors: missing {PHOTO}")
+    image = cv2.resize(image, (WIDTH, HEIGHT))
+    frames = []
+    for i in range(n):
+        angle = 8.0 * math.sin(2 * math.pi * i / n)
+        m = cv2.getRotationMatrix2D((WIDTH / 2, HEIGHT / 2), angle, 1.0)
+        m[:, 2] += (40.0 * math.sin(2 * math.pi * i / n), 20.0 * math.cos(2 * math.pi * i / n))
+        frames.append(cv2.warpAffine(image, m, (WIDTH, HEIGHT), borderMode=cv2.BORDER_REPLICATE))
+    return frames
+
+
+def thread_suffix(n: int, threads: list[int]) -> str:
+    return f" {n}t" if len(threads) > 1 else ""
+
+
+def configs(threads: list[int]) -> list[tuple[str, str, dict]]:
+    """(label, plugin, options) of every run."""
+    out = []
+    for model in ("lite", "full"):
+        for tracking in (False, True):
+            mode = "tracking" if tracking else "every-frame"
+            for n in threads:
+                suffix = thread_suffix(n, threads)
+                out.append((f"onnx-hands {model} {mode}{suffix}", "onnx-hands",
+                            {"model": model, "tracking": tracking, "max_hands": 1,
+                             "intra_op_threads": n}))
+            out.append((f"mediapipe-hands {model} {mode}", "mediapipe-hands",
+                        {"model": model, "tracking": tracking, "max_hands": 1}))
+    out.append(("color-markers", "color-markers", {}))
+    return out
+
+
+def baseline_of(plugin: str, options: dict, have_mediapipe: bool, fallback: str) -> str:
+    if not have_mediapipe:
+        return fallback
+    if plugin == "color-markers":
+        return "mediapipe-hands lite tracking"
+    mode = "tracking" if options["tracking"] else "every-frame"
+    return f"mediapipe-hands {options['model']} {mode}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=60, help="frames in the clip")
+    parser.add_argument("--rounds", type=int, default=5, help="passes over the clip per detector")
+    parser.add_argument("--threads", default="1",
+                        help="onnx-hands intra-op thread counts to compare, e.g. 1,2")
+    parser.add_argument("--json", action="store_true", help="print one JSON document")
+    args = parser.parse_args()
+    threads = [int(t) for t in args.threads.split(",")]
+
+    host = default_host()
+    ctx = PluginContext(config_dir=Path.cwd(), data_dir=Path.cwd())
+    frames = clip(args.frames)
+    runs, notes = {}, []
+    for label, plugin, options in configs(threads):
+        try:
+            provider = host.get("detector", plugin)
+            runs[label] = {"plugin": plugin, "options": options,
+                           "detector": provider.create(options, ctx), "ms": [], "found": 0}
+        except (KeyError, PluginUnavailable) as exc:
+            note = f"{plugin}: {exc}"
+            if note not in notes:
+                notes.append(note)
+    have_mediapipe = any(r["plugin"] == "mediapipe-hands" for r in runs.values())
+    if not any(r["plugin"] == "onnx-hands" for r in runs.values()):
+        sys.exit("bench_detectors: onnx-hands is unavailable; " + "; ".join(notes))
+
+    for run in runs.values():  # warm-up: first inference allocates, first frame detects
+        for image in frames[:5]:
+            run["detector"].detect(Frame(image=image, t_ns=0, seq=0))
+        run["palm_runs0"] = getattr(run["detector"], "palm_runs", 0)
+    for _ in range(args.rounds):
+        for run in runs.values():
+            det = run["detector"]
+            for i, image in enumerate(frames):
+                t0 = time.perf_counter_ns()
+                kp = det.detect(Frame(image=image, t_ns=t0, seq=i))
+                run["ms"].append((time.perf_counter_ns() - t0) / 1e6)
+                run["found"] += bool(kp.points)
+
+    fallback = "onnx-hands lite every-frame" + thread_suffix(threads[0], threads)
+    rows = []
+    for label, run in runs.items():
+        ms = np.array(run["ms"])
+        base = baseline_of(run["plugin"], run["options"], have_mediapipe, fallback)
+        base_ms = float(np.median(runs[base]["ms"])) if base in runs else float("nan")
+        rows.append({"detector": label, "median_ms": float(np.median(ms)),
+                     "mean_ms": float(ms.mean()), "p10_ms": float(np.percentile(ms, 10)),
+                     "p90_ms": float(np.percentile(ms, 90)),
+                     "frames_with_keypoints": run["found"] / len(ms), "baseline": base,
+                     "ratio": float(np.median(ms)) / base_ms,
+                     "palm_runs_per_frame": (run["detector"].palm_runs - run["palm_runs0"])
+                     / len(ms) if run["plugin"] == "onnx-hands" else None})
+    for run in runs.values():
+        close = getattr(run["detector"], "close", None)
+        if close:
+            close()
+
+    baseline_note = ("ratios are to mediapipe-hands in the same model and mode (color-markers: "
+                     "to mediapipe-hands lite tracking)" if have_mediapipe else
+                     f"mediapipe-hands is not installed: ratios are to {fallback}, "
+                     "not to MediaPipe")
+    if args.json:
+        print(json.dumps({"frame": [WIDTH, HEIGHT], "frames": len(frames), "rounds": args.rounds,
+                          "mediapipe": have_mediapipe, "note": baseline_note,
+                          "unavailable": notes, "rows": rows}, indent=2))
+        return
+    print(f"per-frame detector latency at {WIDTH}x{HEIGHT}, {len(frames)} frames × "
+          f"{args.rounds} rounds, interleaved")
+    for note in notes:
+        print(f"  unavailable: {note}")
+    print(f"  {baseline_note}")
+    print(f"{'detector':34} {'median':>8} {'mean':>8} {'p10':>8} {'p90':>8} {'found':>6} "
+          f"{'palm/f':>6} {'ratio':>6}")
+    for r in rows:
+        palm = "" if r["palm_runs_per_frame"] is None else f"{r['palm_runs_per_frame']:.2f}"
+        print(f"{r['detector']:34} {r['median_ms']:6.2f}ms {r['mean_ms']:6.2f}ms "
+              f"{r['p10_ms']:6.2f}ms {r['p90_ms']:6.2f}ms {r['frames_with_keypoints']:6.0%} "
+              f"{palm:>6} {r['ratio']:6.2f}")
+    print("ratio: median over the baseline's median; p10 is the least disturbed decile on a "
+          "shared machine; palm/f: palm detector runs per frame")
+
+
+if __name__ == "__main__":
+    main()
