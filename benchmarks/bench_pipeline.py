@@ -1,15 +1,17 @@
 """The recording pipeline on one core: synthetic → color-markers → marker-depth → store.
 
-Two measurements, in this one process, pinned to one CPU core (`--cores` to change):
+Two measurements, in this one process:
 
-1. Throughput. The synthetic scene's frames (640×480, a whole trial's movement) are
+1. Throughput, pinned to one CPU core (`--cores` to change). The synthetic scene's frames (640×480, a whole trial's movement) are
    pre-rendered into memory and into an MJPG file. Baseline: a bare OpenCV loop that decodes
    that file and discards each frame. Pipeline: the real `Recorder` fed by a replay source as
    fast as it can take frames, one trial spanning them all: capture thread, color-markers,
    marker-depth, the store's writer (frames, keypoints, points3d) and the trial video. Printed:
    frames per second of each and their ratio. Target: the pipeline sustains ≥ 120 fps.
-2. Real time. The synthetic source at 60 fps in real time through the same recorder for
-   `--seconds`; printed: frames stored, drops (sequence gaps) added by the agent. Target: 0.
+2. Real time, on every core: the synthetic source at 60 fps in real time through the same
+   recorder for `--seconds`. The renderer is the camera here (about 8 ms a frame), so it
+   gets the machine's other core as a real camera would cost the host nothing; printed:
+   frames stored, drops (sequence gaps) added by the agent. Target: 0.
 
     python benchmarks/bench_pipeline.py               # 20 s real-time run
     python benchmarks/bench_pipeline.py --seconds 60
@@ -132,6 +134,7 @@ def main() -> None:
     ap.add_argument("--cores", default="0", help="CPU cores to pin to (comma list)")
     args = ap.parse_args()
     cores = {int(c) for c in args.cores.split(",")}
+    all_cores = os.sched_getaffinity(0)
     os.sched_setaffinity(0, cores)
     cv2.setNumThreads(1)
     host = default_host()
@@ -147,6 +150,7 @@ def main() -> None:
         print(f"pipeline  recorder+color-markers+marker-depth+store+video : {fps:8.1f} fps")
         print(f"ratio pipeline/baseline                  : {fps / base:8.2f}")
         print(f"target ≥ 120 fps                         : {'met' if fps >= 120 else 'NOT met'}")
+        os.sched_setaffinity(0, all_cores)
         rt = realtime_drops(host, args.seconds, workdir)
         print(f"real time 60 fps for {args.seconds:.0f} s: stored {rt['stored']} of "
               f"{rt['expected']} frames, {rt['seq_gaps']} sequence gaps, "
