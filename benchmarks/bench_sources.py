@@ -8,7 +8,9 @@ in this one process:
 * bare loop (baseline): the emulated camera's own output consumed directly — the V4L2 fake
   backend's `read()`, or the OAK fake's `MessageQueue.get()` + `getCvFrame()` — no agent code;
 * agent: the source plugin → `color-markers` → `marker-depth` → the store's `Writer`
-  (frames, keypoints and points3d rows, as the recorder writes them) plus the trial video.
+  (frames, keypoints and points3d rows, as the recorder writes them) plus the trial video,
+  threaded as the recorder is: a capture thread only moves frames from `source.read()` into
+  an inbox, and the processing loop consumes the inbox.
 
 Printed per source: frames expected/got, drops seen by the agent (the source's own count and
 the seq gaps a recorder would count; the camera drops nothing, so every drop is the agent's),
@@ -23,8 +25,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
 import tempfile
+import threading
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -120,14 +124,25 @@ def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, sec
                      opts["fps"]) if video else None
     run = Run()
     n_points = 0
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    stop = threading.Event()
+
+    def capture() -> None:
+        while not stop.is_set():
+            frame = source.read(0.5)
+            if frame is not None:
+                inbox.put(frame)
+        inbox.put(None)
+
     source.open()
-    end = time.monotonic() + seconds
     cpu0 = time.process_time()
+    reader = threading.Thread(target=capture, name="capture", daemon=True)
+    reader.start()
+    threading.Timer(seconds, stop.set).start()
     index = 0
-    while time.monotonic() < end:
-        frame = source.read(0.5)
-        if frame is None:
-            continue
+    backlog = 0
+    while (frame := inbox.get()) is not None:
+        backlog = max(backlog, inbox.qsize())
         dropped = frame.seq - run.seqs[-1] - 1 if run.seqs else 0
         run.seqs.append(frame.seq)
         writer.insert("frames", {"trial_id": trial.id, "frame_index": index, "seq": frame.seq,
@@ -150,6 +165,7 @@ def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, sec
         run.latency_ns.append(time.monotonic_ns() - captured_ns)
         index += 1
     run.cpu_s = time.process_time() - cpu0
+    reader.join()
     health = source.health()
     source.close()
     if sink is not None:
@@ -159,7 +175,8 @@ def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, sec
         "select count(*) from frames where trial_id = ?", [trial.id]).fetchone()[0])
     writer.close()
     run.extra = {"source_dropped": health.n_dropped, "stored_frames": stored,
-                 "points_per_frame": n_points / max(index, 1), "fps": health.fps}
+                 "points_per_frame": n_points / max(index, 1), "fps": health.fps,
+                 "max_backlog": backlog}
     return run
 
 
@@ -205,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 "bare_cpu_ms_per_frame": b_cpu, "agent_cpu_ms_per_frame": a_cpu,
                 "cpu_ratio": a_cpu / b_cpu if b_cpu > 0 else float("inf"),
                 "points_per_frame": agent.extra["points_per_frame"],
+                "max_inbox_backlog": agent.extra["max_backlog"],
             }
     print(f"{args.seconds:g} s at {args.fps:g} fps, {args.width}x{args.height}, "
           f"video {'off' if args.no_video else 'on'}; pipeline: source -> color-markers -> "
@@ -222,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(p50 difference)")
         print(f"  CPU per frame: bare {r['bare_cpu_ms_per_frame']:.3f} ms, agent "
               f"{r['agent_cpu_ms_per_frame']:.3f} ms, ratio {r['cpu_ratio']:.1f}x; "
-              f"{r['points_per_frame']:.2f} 3D points per frame")
+              f"{r['points_per_frame']:.2f} 3D points per frame; largest inbox backlog "
+              f"{r['max_inbox_backlog']} frames")
     if args.json:
         print(json.dumps(results))
     lost = {k: r for k, r in results.items()

@@ -310,6 +310,11 @@ class DepthAISource:
 
     # -- reporting -----------------------------------------------------------------------------
 
+    @property
+    def fps(self) -> float:
+        """The configured colour rate (what the recorder writes into the trial video's header)."""
+        return float(self.opts["fps"])
+
     def health(self) -> SourceHealth:
         """Counters since the source was created (the recorder diffs them per trial)."""
         recent = list(self._recent_t_ns)

@@ -513,6 +513,12 @@ class V4L2Source:
     def n_dropped(self) -> int:
         return self.n_dropped_device + self.n_dropped_host
 
+    @property
+    def fps(self) -> float:
+        """The negotiated rate (what the recorder writes into the trial video's header)."""
+        negotiated = self._info.get("negotiated", {}).get("fps") or 0.0
+        return float(negotiated) if negotiated > 0 else float(self.opts["fps"])
+
     def health(self) -> SourceHealth:
         """Counters since the source was created (the recorder diffs them per trial)."""
         recent = list(self._recent_t_ns)

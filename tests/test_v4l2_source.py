@@ -101,6 +101,7 @@ def test_negotiated_settings_are_read_back_and_clamps_reported(caplog):
                                "fps": {"requested": 60.0, "actual": 30.0}}
     assert "asked for fps=60.0, the camera runs 30.0" in caplog.text
     assert info["requested"]["fourcc"] == "MJPG" and info["negotiated"]["fourcc"] == "MJPG"
+    assert src.fps == 30.0  # the recorder's video header follows the camera, not the request
     frames, _, _ = _drain(src)
     # drops are judged against the negotiated 30 fps, not the requested 60
     assert len(frames) == 3 and src.n_dropped == 0
