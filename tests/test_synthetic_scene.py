@@ -195,6 +195,8 @@ def test_source_returns_none_before_the_first_frame_and_drops_when_behind(provid
     time.sleep(0.3)  # 15 frame periods without reading: only the driver's queue survives
     nxt = src.read(1.0)
     assert nxt.seq > 5 and src.health().n_dropped == nxt.seq - 1
+    # it had been waiting in the queue: stamped when it arrived, not when it was read
+    assert nxt.t_ns == src.start_ns + round(nxt.seq * 1e9 / 50)
 
 
 def test_source_bad_options_are_plugin_errors(provider):
