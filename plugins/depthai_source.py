@@ -209,8 +209,13 @@ class DepthAISource:
                 outcome["error"] = None
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 outcome["error"] = exc
-            if abandoned.is_set() and outcome["error"] is None:
-                pipe.stop()  # it came up after we gave up on it: release the device
+            if abandoned.is_set() or outcome["error"] is not None:
+                # Failed half way (device open, pipeline refused), or came up after we gave
+                # up on it: either way the device must be released for the next attempt.
+                try:
+                    pipe.stop()
+                except Exception as exc:  # noqa: BLE001 - nothing more to release
+                    log.debug("depthai stop after a failed start: %s", exc)
 
         worker = threading.Thread(target=run, name="depthai-open", daemon=True)
         worker.start()
