@@ -321,7 +321,7 @@ class DepthAISource:
         return float(self.opts["fps"])
 
     def health(self) -> SourceHealth:
-        """Counters since the source was created (the recorder diffs them per trial)."""
+        """Cumulative since the source was created; per trial, the recorder counts seq gaps."""
         recent = list(self._recent_t_ns)
         fps = 0.0
         if len(recent) >= 2 and recent[-1] > recent[0]:
