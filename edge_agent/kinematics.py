@@ -151,7 +151,12 @@ def _first_sustained(mask: np.ndarray, start: int, hold: int) -> int | None:
 
 def trial_metrics(k: Kinematics, go_s: float, params: KinematicsParams = KinematicsParams()
                   ) -> dict[str, float | None]:
-    """The per-trial metrics; a metric that cannot be computed is None, never a guess."""
+    """The per-trial metrics; a metric that cannot be computed is None, never a guess.
+
+    Onset and offset times are where the speed crosses the threshold, interpolated between
+    the two samples around the crossing: at 60 fps the sample itself would bias reaction time
+    late by half a frame on average (8 ms, 2-3 % of a typical reaction time).
+    """
     names = ("reaction_time_s", "movement_time_s", "peak_speed_mm_s", "time_to_peak_speed_s",
              "time_to_peak_speed_pct", "peak_aperture_mm", "time_to_peak_aperture_s",
              "time_to_peak_aperture_pct", "deceleration_time_s", "path_length_mm",
@@ -160,32 +165,45 @@ def trial_metrics(k: Kinematics, go_s: float, params: KinematicsParams = Kinemat
     on, off = find_onset_offset(k.t_s, k.wrist_speed_mm_s, go_s, params)
     if on is None:
         return m
-    t = k.t_s
-    m["reaction_time_s"] = float(t[on] - go_s)
+    t, speed_all = k.t_s, k.wrist_speed_mm_s
+    t_on = _crossing_s(t, speed_all, on, params.onset_speed_mm_s)
+    m["reaction_time_s"] = float(t_on - go_s)
     if off is None:
         return m
-    mt = float(t[off] - t[on])
+    t_off = _crossing_s(t, speed_all, off, params.onset_speed_mm_s)
+    mt = float(t_off - t_on)
     m["movement_time_s"] = mt
     win = slice(on, off + 1)
-    speed = k.wrist_speed_mm_s[win]
+    speed = speed_all[win]
     if np.any(np.isfinite(speed)):
         ip = int(np.nanargmax(speed))
         m["peak_speed_mm_s"] = float(speed[ip])
-        m["time_to_peak_speed_s"] = float(t[on + ip] - t[on])
+        m["time_to_peak_speed_s"] = float(t[on + ip] - t_on)
         m["time_to_peak_speed_pct"] = 100.0 * m["time_to_peak_speed_s"] / mt if mt > 0 else None
-        m["deceleration_time_s"] = float(t[off] - t[on + ip])
+        m["deceleration_time_s"] = float(t_off - t[on + ip])
         m["log_dimensionless_jerk"] = log_dimensionless_jerk(speed, t[1] - t[0])
         m["sparc"] = sparc(speed, 1.0 / (t[1] - t[0]), params.sparc_cutoff_hz)
     ap = k.aperture_mm[win]
     if np.any(np.isfinite(ap)):
         ia = int(np.nanargmax(ap))
         m["peak_aperture_mm"] = float(ap[ia])
-        m["time_to_peak_aperture_s"] = float(t[on + ia] - t[on])
+        m["time_to_peak_aperture_s"] = float(t[on + ia] - t_on)
         m["time_to_peak_aperture_pct"] = 100.0 * m["time_to_peak_aperture_s"] / mt if mt > 0 else None
     steps = np.linalg.norm(np.diff(k.wrist_mm[win], axis=0), axis=1)
     if np.any(np.isfinite(steps)):
         m["path_length_mm"] = float(np.nansum(steps))
     return m
+
+
+def _crossing_s(t: np.ndarray, speed: np.ndarray, i: int, threshold: float) -> float:
+    """Time where `speed` crosses `threshold` between samples i-1 and i (t[i] if it cannot
+    be interpolated)."""
+    if i == 0 or not (np.isfinite(speed[i - 1]) and np.isfinite(speed[i])):
+        return float(t[i])
+    a, b = speed[i - 1] - threshold, speed[i] - threshold
+    if a == b or a * b > 0:
+        return float(t[i])
+    return float(t[i - 1] + (t[i] - t[i - 1]) * a / (a - b))
 
 
 def log_dimensionless_jerk(speed: np.ndarray, dt_s: float) -> float | None:
