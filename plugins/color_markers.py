@@ -177,16 +177,21 @@ class ColorMarkers:
         return blob
 
     def _moments(self, roi: np.ndarray, blob: np.ndarray, colour: str, u0: int, v0: int) -> Ball | None:
-        core = cv2.erode(blob, self._kernel)
+        # the ring reaches 2 px inside the thresholded blob too: a codec's chroma blur moves
+        # colour inwards as well as outwards, and only a ring that holds both keeps the area
+        core = cv2.erode(blob, self._kernel, iterations=2)  # counted as fully covered
+        # the ball's colour is read in the core, or just inside the blob for a tiny ball
+        inside = core if core.sum() >= 3 else cv2.erode(blob, self._kernel)
         near = cv2.dilate(blob, self._kernel, iterations=self.ring)
         ring = near > core
         outer = (1 - near).astype(np.float32)
         core_f = core.astype(np.float32)
-        if core_f.sum() < 1 or outer.sum() < 4 or not ring.any():
+        n_inside = float(inside.sum())
+        if n_inside < 1 or outer.sum() < 4 or not ring.any():
             return None
         pix = roi.astype(np.float32)
         bg = _local_mean(pix, outer, 1.0)
-        ball = (pix * core_f[..., None]).reshape(-1, 3).sum(axis=0) / core_f.sum()
+        ball = (pix * inside[..., None]).reshape(-1, 3).sum(axis=0) / n_inside
         cov, separation = _coverage(pix[ring], bg[ring], ball)
         if separation < _MIN_CONTRAST:
             return None
