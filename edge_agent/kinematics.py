@@ -95,8 +95,14 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def compute(t_s: np.ndarray, thumb_mm: np.ndarray, index_mm: np.ndarray, wrist_mm: np.ndarray,
             params: KinematicsParams = KinematicsParams()) -> Kinematics:
-    """Filtered positions, aperture and wrist speed from raw per-frame points (NaN = missing)."""
+    """Filtered positions, aperture and wrist speed from raw per-frame points (NaN = missing).
+
+    Samples are put in time order first (keeping the first of equal stamps): a source whose
+    stamps jitter across each other must not turn into speed spikes."""
     t_s = np.asarray(t_s, dtype=float)
+    t_s, first = np.unique(t_s, return_index=True)
+    thumb_mm, index_mm, wrist_mm = (np.asarray(x, dtype=float).reshape(-1, 3)[first]
+                                    for x in (thumb_mm, index_mm, wrist_mm))
     grid = uniform_grid(t_s)
     if len(grid) < 2:
         empty = np.full((len(grid), 3), np.nan)

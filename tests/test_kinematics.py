@@ -69,3 +69,13 @@ def test_smoothness_is_amplitude_invariant_and_penalises_tremor():
     ldlj = kin.log_dimensionless_jerk
     assert ldlj(3 * smooth, 0.001) == pytest.approx(ldlj(smooth, 0.001))
     assert ldlj(shaky, 0.001) < ldlj(smooth, 0.001) - 1
+
+
+def test_out_of_order_stamps_are_sorted_not_turned_into_spikes():
+    t = np.arange(0, 3, 1 / 60)
+    w = reach(t)
+    order = np.arange(len(t))
+    order[[50, 51]] = order[[51, 50]]
+    k_sorted = kin.compute(t, w, w, w)
+    k_shuffled = kin.compute(t[order], w[order], w[order], w[order])
+    assert np.allclose(k_sorted.wrist_speed_mm_s, k_shuffled.wrist_speed_mm_s, equal_nan=True)
