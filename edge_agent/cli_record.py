@@ -99,6 +99,13 @@ def demo(workdir: Path, trials: int, detector: str, as_json: bool) -> None:
         emit_json({k: v for k, v in report.items() if k != "results"})
         return
     _print_results(report["results"], report["truth"])
+    for t in report["trials"]:
+        em = t["camera_vs_em"]
+        if em:
+            click.echo(f"trial {t['index']}: GO {t['go_error_ms']:+.2f} ms from the true cue; "
+                       f"camera vs EM: aperture RMSE {em['aperture_mm']['rmse']:.2f} mm, "
+                       f"wrist speed RMSE {em['wrist_speed_mm_s']['rmse']:.1f} mm/s "
+                       f"(r = {em['wrist_speed_mm_s']['r']:.3f})")
     click.echo(f"database: {report['db']}")
     click.echo(f"report:   {report['report_dir']}")
 

@@ -40,21 +40,39 @@ def read_camera_csv(path: Path) -> Series:
 def read_em_csv(path: Path, params: kin.KinematicsParams) -> Series:
     """EM CSV (`t_s,sensor,x_mm,y_mm,z_mm,...`) → filtered aperture and wrist speed."""
     rows = _rows(path, ("t_s", "sensor", "x_mm", "y_mm", "z_mm"))
-    by_sensor: dict[str, list[tuple[float, list[float]]]] = {}
+    by_sensor: dict[str, tuple[list[float], list[list[float]]]] = {}
     for i, r in rows:
         pos = [_num(r, k, path, i) for k in ("x_mm", "y_mm", "z_mm")]
-        by_sensor.setdefault(r["sensor"], []).append((_num(r, "t_s", path, i), pos))
+        ts, xs = by_sensor.setdefault(r["sensor"], ([], []))
+        ts.append(_num(r, "t_s", path, i))
+        xs.append(pos)
+    try:
+        return em_series({k: (np.array(t), np.array(x)) for k, (t, x) in by_sensor.items()}, params)
+    except CompareInputError as exc:
+        raise CompareInputError(f"{path}: {exc}") from None
+
+
+def em_series(by_sensor: dict[str, tuple[np.ndarray, np.ndarray]],
+              params: kin.KinematicsParams) -> Series:
+    """Aperture and wrist speed from per-sensor EM samples (t_s, (N, 3) mm), on the wrist
+    sensor's timestamps, filtered exactly as the camera's."""
     missing = {"thumb_tip", "index_tip", "wrist"} - set(by_sensor)
     if missing:
-        raise CompareInputError(f"{path}: no samples for sensor(s) {', '.join(sorted(missing))} "
+        raise CompareInputError(f"no samples for sensor(s) {', '.join(sorted(missing))} "
                                 f"(found: {', '.join(sorted(by_sensor)) or 'none'})")
-    t = np.array(sorted({s[0] for s in by_sensor["wrist"]}))
+    t = np.unique(by_sensor["wrist"][0])
+
     def on_t(name: str) -> np.ndarray:
-        ts = np.array([s[0] for s in by_sensor[name]])
-        xs = np.array([s[1] for s in by_sensor[name]])
+        ts, xs = by_sensor[name]
         order = np.argsort(ts)
         return kin.resample(ts[order], xs[order], t, params.max_gap_s)
-    k = kin.compute(t, on_t("thumb_tip"), on_t("index_tip"), on_t("wrist"), params)
+
+    return camera_series(t, on_t("thumb_tip"), on_t("index_tip"), on_t("wrist"), params)
+
+
+def camera_series(t_s: np.ndarray, thumb_mm: np.ndarray, index_mm: np.ndarray,
+                  wrist_mm: np.ndarray, params: kin.KinematicsParams) -> Series:
+    k = kin.compute(t_s, thumb_mm, index_mm, wrist_mm, params)
     return Series(k.t_s, k.aperture_mm, k.wrist_speed_mm_s)
 
 

@@ -1,8 +1,13 @@
 """`edge-agent demo`: one full session on the embedded default, checked against ground truth.
 
-The synthetic scene (hil_mocks) renders the marker glove performing the trials; the GO cue
-schedule is shared with the scene so the virtual patient reacts to it. The demo writes the
-database, every trial's video, and a report comparing the stored metrics with the truth.
+Everything a clinic session has, emulated by `hil_mocks`: the synthetic scene renders the
+marker glove performing the trials (the camera); an emulated trigger box on a pseudo-terminal
+gives the GO cues — on a schedule shared with the scene, so the virtual patient reacts to
+them — and TTL sync pulses from its own drifting, wrapping µs counter; an emulated NDI Aurora
+on another pseudo-terminal measures the same three points as the camera, in its own frame
+(the table), at 40 Hz. The agent talks to both through its real serial plugins. The demo
+writes the database, every trial's video, and a report comparing the stored metrics with the
+truth and the camera with the EM reference, on the one host clock.
 """
 
 from __future__ import annotations
@@ -12,22 +17,29 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from . import compare
 from . import config as config_mod
 from .export import session_export
 from .plugins import PluginHost
 from .recorder import Recorder
 from .store import Store
+from .types import CLINICAL_POINTS
 
 DEMO_PERIOD_S = 8.0
 DEMO_FIRST_GO_S = 1.5
 DEMO_FPS = 60
 DEMO_SIZE = (640, 480)
+EM_SENSORS = {"0A": "thumb_tip", "0B": "index_tip", "0C": "wrist"}
 TRUTH_METRICS = ("reaction_time_s", "movement_time_s", "peak_speed_mm_s", "peak_aperture_mm")
 
 
 def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
              detector: str = "color-markers") -> dict[str, Any]:
+    from hil_mocks.aurora import Aurora
     from hil_mocks.synthetic_scene import Scenario
+    from hil_mocks.trigger_box import TriggerBox
 
     workdir = Path(workdir).resolve()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -46,15 +58,23 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
         "session": {"subject": "DEMO", "trials": trials, "trial_duration_s": 6.0,
                     "pre_roll_s": 1.0},
     }
-    cfg = config_mod.parse(raw, host, base_dir=workdir)
     go_ns = [start_ns + int(round(g * 1e9)) for g in scenario.go_times_s]
-    recorder = Recorder(cfg, host, workdir=workdir, go_schedule_ns=go_ns)
-    results = recorder.run()
+    box = TriggerBox(go_schedule_ns=go_ns, drift_ppm=35.0, jitter_us=50.0, ttl_interval_s=1.0)
+    aurora = Aurora(tools=tuple(EM_SENSORS), rate_hz=40.0, drift_ppm=-20.0)
+    aurora.pose_fn = _em_pose(scenario, aurora, start_ns)
+    raw["trigger"] = [{"plugin": "serial-trigger", "port": box.port}]
+    raw["tracker"] = [{"plugin": "ndi-aurora", "port": aurora.port, "sensors": EM_SENSORS}]
+    cfg = config_mod.parse(raw, host, base_dir=workdir)
+    with box, aurora:
+        recorder = Recorder(cfg, host, workdir=workdir)
+        results = recorder.run()
     truth = [{k: scenario.truth_metrics(i).get(k) for k in TRUTH_METRICS} for i in range(trials)]
     report_dir = workdir / "report"
     report_dir.mkdir(exist_ok=True)
     with Store(db) as store:
         doc = session_export(store, recorder.session.id)
+        versus_em = [camera_vs_em(store, r.id, cfg.kinematics) for r in results]
+    go_error_ms = [(t["go_t_ns"] - true) / 1e6 for t, true in zip(doc["trials"], go_ns)]
     (report_dir / f"session-{recorder.session.id}.json").write_text(json.dumps(doc, indent=2))
     summary = {
         "session": recorder.session.id, "db": str(db), "report_dir": str(report_dir),
@@ -62,8 +82,49 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
         "trials": [{"index": r.index, "status": r.status, "n_frames": r.n_frames,
                     "n_dropped": r.n_dropped,
                     "metrics": {k: r.metrics.get(k) for k in TRUTH_METRICS},
-                    "truth": truth[i]} for i, r in enumerate(results)],
+                    "truth": truth[i], "go_error_ms": go_error_ms[i],
+                    "camera_vs_em": versus_em[i]} for i, r in enumerate(results)],
     }
     (report_dir / "summary.json").write_text(json.dumps(
         {k: v for k, v in summary.items() if k != "results"}, indent=2))
     return summary
+
+
+def camera_vs_em(store: Store, trial_id: int, params: Any) -> dict[str, Any]:
+    """Agreement of the trial's camera aperture and wrist speed with the EM reference, both
+    on the host clock (offset 0: one clock is the point)."""
+    cam_rows = store.points3d(trial_id)
+    em_rows = store.tracker_samples(trial_id)
+    if not cam_rows or not em_rows:
+        return {}
+    t_ns = sorted({r["t_ns"] for r in cam_rows})
+    index = {t: i for i, t in enumerate(t_ns)}
+    cam = {n: np.full((len(t_ns), 3), np.nan) for n in CLINICAL_POINTS}
+    for r in cam_rows:
+        if r["name"] in cam:
+            cam[r["name"]][index[r["t_ns"]]] = (r["x_mm"], r["y_mm"], r["z_mm"])
+    t_s = np.array(t_ns) / 1e9
+    em: dict[str, tuple[list, list]] = {}
+    for r in em_rows:
+        ts, xs = em.setdefault(r["sensor"], ([], []))
+        ts.append(r["t_ns"] / 1e9)
+        xs.append((r["x_mm"], r["y_mm"], r["z_mm"]))
+    result = compare.compare(
+        compare.camera_series(t_s, cam["thumb_tip"], cam["index_tip"], cam["wrist"], params),
+        compare.em_series({k: (np.array(t), np.array(x)) for k, (t, x) in em.items()}, params),
+        offset_s=0.0)
+    return {k: result[k] for k in ("aperture_mm", "wrist_speed_mm_s")}
+
+
+def _em_pose(scenario: Any, aurora: Any, start_ns: int):
+    """The Aurora's view of the scene: each sensor at its ball, in the table frame."""
+    R, t = scenario.T_table_cam[:3, :3], scenario.T_table_cam[:3, 3]
+
+    def pose(device_s: float, handle: str) -> tuple[float, ...]:
+        frame = int(round(device_s * aurora.rate_hz))
+        scene_s = (aurora.frame_time_ns(frame) - start_ns) / 1e9
+        p_cam = scenario.truth_points_mm(scene_s)[EM_SENSORS[handle]]
+        x, y, z = R @ p_cam + t
+        return (float(x), float(y), float(z), 1.0, 0.0, 0.0, 0.0)
+
+    return pose
