@@ -68,6 +68,11 @@ def unavailable_reason() -> str | None:
     if missing:
         return (f"run edge-agent models provision (missing in {models.data_dir()}: "
                 f"{', '.join(missing)})")
+    from edge_agent.models.tflite_to_onnx import CONVERTER_VERSION
+
+    if models.converter_version() != CONVERTER_VERSION:
+        return (f"run edge-agent models provision (the models in {models.data_dir()} were "
+                f"converted by another edge-agent version)")
     return None
 
 
@@ -214,11 +219,13 @@ class OnnxHands:
 
 
 def _crop(image: np.ndarray, roi: geo.Roi, size: int, border: int) -> np.ndarray:
-    """The (1, size, size, 3) RGB float tensor in [0, 1] of `roi`, as ImageToTensor makes it."""
+    """The (1, 3, size, size) RGB tensor in [0, 1] of `roi`, as ImageToTensor makes it.
+
+    Channels-first because the provisioned models take NCHW (one transpose fewer per frame).
+    """
     patch = cv2.warpAffine(image, geo.crop_matrix(roi, size), (size, size),
                            flags=cv2.INTER_LINEAR, borderMode=border, borderValue=(0, 0, 0))
-    rgb = cv2.cvtColor(patch, cv2.COLOR_BGR2RGB)
-    return (rgb.astype(np.float32) * np.float32(1.0 / 255.0))[None]
+    return cv2.dnn.blobFromImage(patch, scalefactor=1.0 / 255.0, swapRB=True)
 
 
 def pick_hand(hands: list[Hand], which: str) -> Hand | None:

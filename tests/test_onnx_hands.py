@@ -140,6 +140,14 @@ def test_registered_as_a_detector_with_its_features(monkeypatch, tmp_path):
         onnx_hands.OnnxHands(options())
 
 
+def test_models_from_another_converter_version_are_unavailable(monkeypatch, tmp_path):
+    for name in models.CATALOG:
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / models.MANIFEST).write_text(json.dumps({"converter_version": 0}))
+    monkeypatch.setenv(models.DATA_DIR_ENV, str(tmp_path))
+    assert "another edge-agent version" in onnx_hands.unavailable_reason()
+
+
 @pytest.mark.parametrize("bad,message", [
     ({"model": "heavy"}, "model must be one of lite, full"),
     ({"hand": "both"}, "hand must be one of any, left, right"),

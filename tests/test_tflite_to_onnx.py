@@ -17,7 +17,7 @@ import pytest
 import tflite
 
 from edge_agent import models
-from edge_agent.models.provision import OUTPUT_NAMES, SOURCES
+from edge_agent.models.provision import INPUT_LAYOUT, OUTPUT_NAMES, SOURCES
 from edge_agent.models.tflite_to_onnx import UnsupportedModel, convert
 
 litert = pytest.importorskip("ai_edge_litert.interpreter", reason="ai-edge-litert (test extra)")
@@ -39,8 +39,10 @@ def run_onnx(model, x: np.ndarray) -> list[np.ndarray]:
     return session.run(None, {session.get_inputs()[0].name: x})
 
 
-def assert_same(data: bytes, x: np.ndarray, **names) -> None:
-    expected, got = run_tflite(data, x), run_onnx(convert(data, **names), x)
+def assert_same(data: bytes, x: np.ndarray, **kw) -> None:
+    """`input_layout="nchw"` in `kw`: the ONNX model gets the same input, channels first."""
+    onnx_x = x.transpose(0, 3, 1, 2) if kw.get("input_layout") == "nchw" else x
+    expected, got = run_tflite(data, x), run_onnx(convert(data, **kw), onnx_x)
     assert len(expected) == len(got)
     for k, (e, g) in enumerate(zip(expected, got)):
         assert e.shape == g.shape, f"output {k}: shape {g.shape}, tflite {e.shape}"
@@ -78,10 +80,15 @@ def test_real_models_match_tflite(real_models, name):
     size = 192 if family == "palm_detection" else 224
     xs = real_inputs(size)
     assert len(xs) == 4, "the shipped hand photos are missing from tests/data/hands"
-    for x in xs:
-        assert_same(data, x, output_names=OUTPUT_NAMES[family], input_names=["input"])
-    model = convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"])
+    for layout in ("nhwc", INPUT_LAYOUT):
+        for x in xs:
+            assert_same(data, x, output_names=OUTPUT_NAMES[family], input_names=["input"],
+                        input_layout=layout)
+    model = convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"],
+                    input_layout=INPUT_LAYOUT)
     assert [o.name for o in model.graph.output] == OUTPUT_NAMES[family]
+    assert [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim] == [
+        1, 3, size, size]
 
 
 # -- tiny models built here ------------------------------------------------------------------

@@ -12,6 +12,7 @@ available imports nothing heavy.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -68,3 +69,12 @@ def missing(names: list[str] | tuple[str, ...], directory: str | Path | None = N
     """Which of `names` are not provisioned (cheap: only checks that the files exist)."""
     where = data_dir(directory)
     return [n for n in names if not (where / n).is_file()]
+
+
+def converter_version(directory: str | Path | None = None) -> int | None:
+    """The converter version recorded in the manifest (None when there is no manifest)."""
+    try:
+        manifest = json.loads((data_dir(directory) / MANIFEST).read_text(encoding="utf-8"))
+        return int(manifest["converter_version"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None

@@ -55,6 +55,9 @@ OUTPUT_NAMES = {
     "hand_landmark": ["landmarks", "hand_presence", "handedness", "world_landmarks"],
 }
 
+#: The ONNX models take (1, 3, H, W) RGB in [0, 1]: the detector builds that directly.
+INPUT_LAYOUT = "nchw"
+
 #: The MediaPipe Tasks bundle layout HandLandmarker expects (only the full pair carries the
 #: metadata Tasks needs).
 TASK_BUNDLE = {
@@ -159,7 +162,7 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
         log(f"converting {name}")
         try:
             model = convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"],
-                            graph_name=stem)
+                            graph_name=stem, input_layout=INPUT_LAYOUT)
         except UnsupportedModel as exc:  # only if the pinned bytes changed, which sha256 forbids
             raise ProvisionError(f"{name}: {exc}") from None
         written[f"{stem}.onnx"] = model.SerializeToString()

@@ -9,7 +9,8 @@ Layout: TFLite is NHWC, ONNX convolutions are NCHW. Every 4-D activation is kept
 the graph (so onnxruntime can fuse Conv+Add+Relu without transposes), constants are transposed
 at conversion time, and a Transpose is emitted only where an operator's meaning depends on the
 layout and its input is in the other one (RESHAPE of the detector heads, FULLY_CONNECTED). Graph
-inputs and outputs keep the TFLite shapes, so the converted model is a drop-in replacement.
+outputs keep the TFLite shapes; inputs too, unless `input_layout="nchw"` asks for channels-first
+inputs (what `onnx-hands` feeds, saving a transpose per inference).
 
 Exactness: SAME padding is computed as TFLite does (extra row/column at the end), dilation and
 depth multiplier are honoured, fused activations become explicit nodes, float16 weights behind
@@ -26,7 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-CONVERTER_VERSION = 1
+CONVERTER_VERSION = 2
 OPSET = 17
 
 _NHWC_TO_NCHW = (0, 3, 1, 2)
@@ -46,24 +47,31 @@ class _Tensor:
 
 
 def convert(tflite_bytes: bytes, *, output_names: Sequence[str] | None = None,
-            input_names: Sequence[str] | None = None, graph_name: str = "model"):
-    """Convert a float TFLite model to an `onnx.ModelProto` (checked by `onnx.checker`)."""
+            input_names: Sequence[str] | None = None, graph_name: str = "model",
+            input_layout: str = "nhwc"):
+    """Convert a float TFLite model to an `onnx.ModelProto` (checked by `onnx.checker`).
+
+    `input_layout="nchw"` declares 4-D inputs channels-first, so a caller that builds NCHW
+    tensors itself (cv2.dnn.blobFromImage) saves the graph's leading Transpose.
+    """
     import onnx
 
+    if input_layout not in ("nhwc", "nchw"):
+        raise ValueError(f"input_layout must be nhwc or nchw, not {input_layout!r}")
     model = _Converter(tflite_bytes, output_names=output_names, input_names=input_names,
-                       graph_name=graph_name).run()
+                       graph_name=graph_name, input_layout=input_layout).run()
     onnx.checker.check_model(model, full_check=True)
     return model
 
 
 def convert_file(src: Path, dst: Path, *, output_names: Sequence[str] | None = None,
-                 input_names: Sequence[str] | None = None) -> None:
+                 input_names: Sequence[str] | None = None, input_layout: str = "nhwc") -> None:
     """Convert `src` (.tflite) to `dst` (.onnx), writing atomically."""
     import onnx
 
     data = Path(src).read_bytes()
     model = convert(data, output_names=output_names, input_names=input_names,
-                    graph_name=Path(src).stem)
+                    graph_name=Path(src).stem, input_layout=input_layout)
     tmp = Path(dst).with_suffix(".onnx.tmp")
     tmp.write_bytes(model.SerializeToString())
     onnx.load(str(tmp))  # a truncated write would fail here, not in the detector
@@ -71,7 +79,8 @@ def convert_file(src: Path, dst: Path, *, output_names: Sequence[str] | None = N
 
 
 class _Converter:
-    def __init__(self, data: bytes, *, output_names, input_names, graph_name: str) -> None:
+    def __init__(self, data: bytes, *, output_names, input_names, graph_name: str,
+                 input_layout: str = "nhwc") -> None:
         import tflite
 
         self.tfl = tflite
@@ -81,6 +90,7 @@ class _Converter:
             raise UnsupportedModel(f"expected one subgraph, found {self.model.SubgraphsLength()}")
         self.graph = self.model.Subgraphs(0)
         self.graph_name = graph_name
+        self.input_layout = input_layout
         self.output_names = list(output_names) if output_names else None
         self.input_names = list(input_names) if input_names else None
         self.op_names = {v: k for k, v in vars(tflite.BuiltinOperator).items()
@@ -217,10 +227,11 @@ class _Converter:
             if t.dtype != np.float32:
                 raise UnsupportedModel(f"input {t.name!r} is {t.dtype}, expected float32")
             name = self.input_names[k] if self.input_names else t.name
-            graph_inputs.append(helper.make_tensor_value_info(name, TensorProto.FLOAT,
-                                                              list(t.shape)))
-            self.values[(index, "native")] = name
-            self.layout[index] = "native"
+            layout = "nchw" if self.input_layout == "nchw" and len(t.shape) == 4 else "native"
+            shape = [t.shape[i] for i in _NHWC_TO_NCHW] if layout == "nchw" else list(t.shape)
+            graph_inputs.append(helper.make_tensor_value_info(name, TensorProto.FLOAT, shape))
+            self.values[(index, layout)] = name
+            self.layout[index] = layout
 
         handlers: dict[str, Callable] = {
             "CONV_2D": self._conv, "DEPTHWISE_CONV_2D": self._depthwise,
