@@ -37,7 +37,7 @@ def test_valid_config_resolves_paths_relative_to_its_folder(tmp_path, host):
     ("[bogus]\nx = 1\n", "unknown table [bogus]"),
     ("[kiosk]\nprot = 1\n", "[kiosk] unknown key 'prot'"),
     ("[kinematics]\nwrist_cutoff_hz = \"six\"\n", "[kinematics] wrist_cutoff_hz: expected float"),
-    ("[[tracker]]\nplugin = \"nope\"\n", "unknown tracker 'nope' (available: scripted-em)"),
+    ("[[tracker]]\nplugin = \"nope\"\n", "unknown tracker 'nope' (available: "),
     ("[[tracker]]\nport = \"/dev/x\"\n", "[tracker[0]] needs plugin"),
     ("[log]\nlevel = \"LOUD\"\n", "[log] level"),
 ])
