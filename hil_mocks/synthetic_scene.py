@@ -42,7 +42,7 @@ _DIGIT_MID = np.array([100.0, -5.0, -10.0])
 _APERTURE_DIR = np.array([-0.25, 1.0, 0.2]) / np.linalg.norm([-0.25, 1.0, 0.2])
 # glove outline for drawing only (hand frame, mm)
 _PALM = np.array([(-12, 8, -6), (-12, -62, -6), (35, -80, 0), (75, -72, 2), (88, -14, 2), (50, 24, 0)], float)
-_FOREARM = np.array([(-12, 8, -6), (-320, 14, -10), (-320, -70, -10), (-12, -62, -6)], float)
+_FOREARM = np.array([(-12, 8, -6), (-700, 14, -10), (-700, -70, -10), (-12, -62, -6)], float)
 _KNUCKLES = np.array([(88, -14, 2), (82, -36, 2), (76, -54, 2), (68, -70, 2)], float)  # index..pinky
 _THUMB_BASE = np.array([40.0, 20.0, 0.0])
 #: Wrist ball at rest, table frame (x towards the target, y left, z up, mm).
@@ -386,8 +386,11 @@ class Scenario:
             k = self.intrinsics(width, height)
             for trial in self.trials[:1]:
                 h = math.radians(trial.heading_deg)
+                # tape on the table: the start position and the object's place, where the
+                # digits close on it at a mean reach
+                grip = 285.0 + _DIGIT_MID[0]
                 for centre, size in ((WRIST_REST_TABLE_MM * [1, 1, 0], 30.0),
-                                     (np.array([300.0 * math.cos(h), 300.0 * math.sin(h), 0.0]), 40.0)):
+                                     (np.array([grip * math.cos(h), grip * math.sin(h), 0.0]), 40.0)):
                     for axis in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0])):
                         ends = [self._project_table(centre + s * size / 2 * axis, k) for s in (-1, 1)]
                         thick = max(1, int(round(12.0 * k[0, 0] / 560.0)))
