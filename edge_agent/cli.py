@@ -94,6 +94,7 @@ def _add_commands(group: click.Group) -> None:
     from . import cli_record  # noqa: F401  (registers demo, record, process, sessions, export)
 
     # -- further core command modules register here ----------------------------------------
+    from . import cli_calibrate  # noqa: F401  (calibrate chessboard/laser/laser-collect/laser-simulate)
     from . import cli_models  # noqa: F401  (models provision, models list)
     from . import cli_compare  # noqa: F401
     from . import cli_doctor  # noqa: F401  (doctor)
