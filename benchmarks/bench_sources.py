@@ -2,11 +2,12 @@
 
 For each source (`v4l2`, `depthai`) its emulated camera streams the synthetic marker-glove
 scene at 60 fps in real time (`hil_mocks.fake_oak`, frames pre-rendered by
-`hil_mocks.synthetic_scene` so the camera itself costs almost nothing). Two runs per source,
+`hil_mocks.synthetic_scene` so the camera itself costs almost nothing). Three runs per source,
 in this one process:
 
 * bare loop (baseline): the emulated camera's own output consumed directly — the V4L2 fake
   backend's `read()`, or the OAK fake's `MessageQueue.get()` + `getCvFrame()` — no agent code;
+* source only: the source plugin's `read()` with nothing behind it (its own bookkeeping);
 * agent: the source plugin → `color-markers` → `marker-depth` → the store's `Writer`
   (frames, keypoints and points3d rows, as the recorder writes them) plus the trial video,
   threaded as the recorder is: a capture thread only moves frames from `source.read()` into
@@ -17,7 +18,7 @@ the seq gaps a recorder would count; the camera drops nothing, so every drop is 
 capture→stored latency (p50/p99) against the bare loop's capture→in-hand latency, the
 per-frame overhead (difference of medians), and CPU time per frame for both, as ratios.
 
-    python benchmarks/bench_sources.py            # 60 s per run (4 runs)
+    python benchmarks/bench_sources.py            # 60 s per run (6 runs)
     python benchmarks/bench_sources.py --seconds 10
 """
 
@@ -102,6 +103,33 @@ def bare_loop(kind: str, device: ScenarioDevice, cfg: vs.CaptureConfig, seconds:
     return run
 
 
+def make_source(kind: str, device: ScenarioDevice, opts: dict, ctx: PluginContext):
+    if kind == "v4l2":
+        return vs.V4L2Source(opts, ctx, lambda: vs.FakeBackend(device),
+                             resolve=lambda d: ("/dev/video-bench", None))
+    return ds.DepthAISource(opts, ctx, lambda: FakeOakPipeline(device, blocking=False))
+
+
+def source_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path,
+                seconds: float) -> Run:
+    """The source plugin alone: what its own bookkeeping adds to the bare loop."""
+    source = make_source(kind, device, opts, PluginContext(config_dir=workdir, data_dir=workdir))
+    run = Run()
+    source.open()
+    end = time.monotonic() + seconds
+    cpu0 = time.process_time()
+    while time.monotonic() < end:
+        frame = source.read(0.5)
+        if frame is not None:
+            captured_ns = frame.device_t_ns if kind == "v4l2" else frame.t_ns
+            run.latency_ns.append(time.monotonic_ns() - captured_ns)
+            run.seqs.append(frame.seq)
+    run.cpu_s = time.process_time() - cpu0
+    run.extra = {"source_dropped": source.health().n_dropped}
+    source.close()
+    return run
+
+
 def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, seconds: float,
                video: bool) -> Run:
     host = default_host()
@@ -109,11 +137,7 @@ def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, sec
     ctx = PluginContext(config_dir=workdir, data_dir=workdir)
     detector = host.get("detector", "color-markers").create({}, ctx)
     estimator = host.get("estimator", "marker-depth").create({"calibration": str(calibration)}, ctx)
-    if kind == "v4l2":
-        source = vs.V4L2Source(opts, ctx, lambda: vs.FakeBackend(device),
-                               resolve=lambda d: ("/dev/video-bench", None))
-    else:
-        source = ds.DepthAISource(opts, ctx, lambda: FakeOakPipeline(device, blocking=False))
+    source = make_source(kind, device, opts, ctx)
     writer = Writer(workdir / f"{kind}.db")
     session = writer.run(lambda db: st.create_session(db, subject="bench", config={},
                                                       plugins=[], workdir=workdir))
@@ -205,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
             module = vs if kind == "v4l2" else ds
             opts = {k: o.default for k, o in module.OPTIONS.items()}
             opts.update(width=args.width, height=args.height, fps=args.fps)
+            alone = source_loop(kind, camera(args.width, args.height, args.fps, images), opts,
+                                workdir, args.seconds)
             agent = agent_loop(kind, camera(args.width, args.height, args.fps, images), opts,
                                workdir, args.seconds, video=not args.no_video)
             b50, a50 = percentile_ms(bare.latency_ns, 50), percentile_ms(agent.latency_ns, 50)
@@ -215,6 +241,10 @@ def main(argv: list[str] | None = None) -> int:
                 "agent_frames": len(agent.seqs), "stored_frames": agent.extra["stored_frames"],
                 "agent_drops_source": agent.extra["source_dropped"],
                 "agent_drops_seq_gaps": agent.seq_gaps, "bare_seq_gaps": bare.seq_gaps,
+                "source_only_frames": len(alone.seqs),
+                "source_only_drops": alone.extra["source_dropped"] + alone.seq_gaps,
+                "source_only_latency_ms_p50": percentile_ms(alone.latency_ns, 50),
+                "source_only_cpu_ms_per_frame": alone.cpu_s / max(len(alone.seqs), 1) * 1e3,
                 "bare_latency_ms_p50": b50, "bare_latency_ms_p99": percentile_ms(bare.latency_ns, 99),
                 "agent_latency_ms_p50": a50,
                 "agent_latency_ms_p99": percentile_ms(agent.latency_ns, 99),
@@ -234,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['agent_drops_seq_gaps']} (seq gaps); bare loop seq gaps {r['bare_seq_gaps']}")
         print(f"  capture->in hand (bare)                p50 {r['bare_latency_ms_p50']:.3f} ms  "
               f"p99 {r['bare_latency_ms_p99']:.3f} ms")
+        print(f"  capture->in hand (source plugin only)  p50 "
+              f"{r['source_only_latency_ms_p50']:.3f} ms  CPU "
+              f"{r['source_only_cpu_ms_per_frame']:.3f} ms/frame, {r['source_only_frames']} "
+              f"frames, {r['source_only_drops']} drops")
         print(f"  capture->queued to the store (agent)  p50 {r['agent_latency_ms_p50']:.3f} ms  "
               f"p99 {r['agent_latency_ms_p99']:.3f} ms")
         print(f"  per-frame overhead capture->store: {r['overhead_ms_per_frame']:.3f} ms "
@@ -245,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(results))
     lost = {k: r for k, r in results.items()
-            if r["agent_drops_source"] or r["agent_drops_seq_gaps"]
+            if r["agent_drops_source"] or r["agent_drops_seq_gaps"] or r["source_only_drops"]
             or r["agent_frames"] < 0.98 * r["expected_frames"]}
     if lost:
         print(f"\nFAIL: the agent dropped frames on {', '.join(lost)}", file=sys.stderr)
