@@ -19,10 +19,10 @@ How the envelope is found, and why this way:
   bin and one slope, which the median ignores.
 * The intercept is the median of the bin minima's residuals: the typical *floor* latency.
 * PING/PONG probes bound the line from both sides (the device answered between send and
-  receive). The probes with the shortest round trip estimate how far the floor latency puts
-  the envelope above the true line, and that correction is subtracted. Only the shortest
-  round trips are used because a long round trip says little about where inside it the device
-  answered.
+  receive). The probes with the shortest round trips (at most twice the shortest, once three
+  are in) estimate how far the floor latency puts the envelope above the true line, and that
+  correction is subtracted. Only short round trips are used because a long one says little
+  about where inside it the device answered.
 * Refits happen when a bin completes (at most once per ``bin_s``) or a probe arrives; between
   them mapping a device time is two multiplications.
 
@@ -39,6 +39,9 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from statistics import median
+
+#: Probes needed before they correct the envelope: one alone may have been unlucky.
+MIN_PROBES = 3
 
 
 class Unwrapper:
@@ -167,6 +170,10 @@ class ClockFit:
 
     # -- fitting ------------------------------------------------------------------------
 
+    def refit(self) -> None:
+        """Fit again now; `add` already does this whenever a bin completes."""
+        self._refit()
+
     def _refit(self) -> None:
         # The newest bin has only just started: its minimum is not a minimum yet.
         bins = list(self._bins)[:-1]
@@ -190,10 +197,14 @@ class ClockFit:
         self._update_correction()
 
     def _update_correction(self) -> None:
-        if not self._probes:
+        if len(self._probes) < MIN_PROBES:
             self._correction = 0.0
             return
-        best = sorted((p for _, p in self._probes), key=lambda p: p.rtt_ns)[: self.n_probes]
+        # A probe only says the device answered somewhere inside its round trip: a long one
+        # (a descheduled reader, a busy device) says little, and its midpoint can be off by
+        # half of it. Only the shortest round trips are used.
+        ranked = sorted((p for _, p in self._probes), key=lambda p: p.rtt_ns)
+        best = [p for p in ranked[: self.n_probes] if p.rtt_ns <= 2 * ranked[0].rtt_ns]
         corrections = []
         for p in best:
             line = self._envelope_ns(p.device)

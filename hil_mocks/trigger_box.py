@@ -73,6 +73,7 @@ class TriggerBox(EmulatorThread):
         # (deadline ns, order, kind, stamped line or None while not yet due)
         self._queue: list[tuple[int, int, str, TruthLine | None]] = []
         self._order = 0
+        self._fifo_ns = 0  # when the last stamped line leaves the UART
         for t in go_schedule_ns:
             self._push(int(t), "GO")
         for t in ttl_schedule_ns:
@@ -112,10 +113,12 @@ class TriggerBox(EmulatorThread):
                 if line is None:
                     continue
                 if self.jitter_us:
-                    # Stamped now, written a little later: the firmware's latency.
+                    # Stamped now, written a little later: the firmware's latency. One UART:
+                    # lines leave in the order they were stamped.
                     delay = int(self._rng.uniform(0.0, self.jitter_us) * 1000)
+                    self._fifo_ns = max(self._fifo_ns, line.event_ns + delay)
                     self._order += 1
-                    heapq.heappush(self._queue, (line.event_ns + delay, self._order, kind, line))
+                    heapq.heappush(self._queue, (self._fifo_ns, self._order, kind, line))
                     continue
             self._send(line)
         deadlines = [d for d in (self._queue[0][0] if self._queue else None, self._next_ttl_ns)

@@ -272,16 +272,23 @@ class NdiAurora(SerialDevice):
 
     def _loop(self, ser: Any) -> None:
         silent = 0
+        frame_s = 1.0 / self.frame_rate_hz
+        cycle_s = 0.0  # smoothed poll round trip
         while not self._stop.is_set():
-            self._write(ser, self._bx)
+            sent = self._write(ser, self._bx)
             if self._read_bx(ser):
                 silent = 0
             else:
                 silent += 1
                 if silent >= MAX_SILENT_POLLS:
                     raise DeviceLost(f"no usable BX reply in {silent} polls")
-            if self.poll_interval_s:
-                self._stop.wait(self._rng.uniform(0.0, self.poll_interval_s))
+            took = (time.monotonic_ns() - sent) / 1e9
+            cycle_s = took if not cycle_s else 0.9 * cycle_s + 0.1 * took
+            # Dither, but never so much that a poll cycle nears a frame: BX only ever returns
+            # the newest frame, so a late poll loses one.
+            dither_s = min(self.poll_interval_s, max(0.0, 0.6 * frame_s - cycle_s))
+            if dither_s:
+                self._stop.wait(self._rng.uniform(0.0, dither_s))
 
     def _read_exact(self, ser: Any, n: int) -> bytes:
         deadline = time.monotonic() + self.reply_timeout_s + self._wire_ns(ser, n) / 1e9

@@ -88,7 +88,8 @@ def test_tracking_session_rate_positions_and_timing(host):
     assert emu.mode == "setup" and emu.baud == 9600  # left as a powered-up unit would be
     frames = sorted({s.frame for s in sink.samples})
     assert frames[-1] > 2**32 > frames[0]
-    assert len(frames) >= 0.98 * (frames[-1] - frames[0] + 1)
+    gaps = [(b - a, a - frames[0]) for a, b in zip(frames, frames[1:]) if b - a > 1]
+    assert len(frames) >= 0.98 * (frames[-1] - frames[0] + 1), (gaps, dev.stats)
     assert len(frames) >= 0.98 * 5.0 * 40 - 8  # at the emulated rate, start-up aside
     assert {s.sensor for s in sink.samples} == set(SENSORS.values())
     errors_ms = []
