@@ -96,7 +96,8 @@ def main() -> None:
         try:
             provider = host.get("detector", plugin)
             runs[label] = {"plugin": plugin, "options": options,
-                           "detector": provider.create(options, ctx), "ms": [], "found": 0}
+                           "detector": provider.create(options, ctx), "ms": [], "found": 0,
+                           "cpu_s": 0.0}
         except (KeyError, PluginUnavailable) as exc:
             note = f"{plugin}: {exc}"
             if note not in notes:
@@ -112,11 +113,13 @@ def main() -> None:
     for _ in range(args.rounds):
         for run in runs.values():
             det = run["detector"]
+            cpu0 = time.process_time()
             for i, image in enumerate(frames):
                 t0 = time.perf_counter_ns()
                 kp = det.detect(Frame(image=image, t_ns=t0, seq=i))
                 run["ms"].append((time.perf_counter_ns() - t0) / 1e6)
                 run["found"] += bool(kp.points)
+            run["cpu_s"] += time.process_time() - cpu0
 
     fallback = "onnx-hands lite every-frame" + thread_suffix(threads[0], threads)
     rows = []
@@ -126,6 +129,7 @@ def main() -> None:
         base_ms = float(np.median(runs[base]["ms"])) if base in runs else float("nan")
         rows.append({"detector": label, "median_ms": float(np.median(ms)),
                      "mean_ms": float(ms.mean()), "p10_ms": float(np.percentile(ms, 10)),
+                     "cpu_ms": run["cpu_s"] * 1e3 / len(ms),
                      "p90_ms": float(np.percentile(ms, 90)),
                      "frames_with_keypoints": run["found"] / len(ms), "baseline": base,
                      "ratio": float(np.median(ms)) / base_ms,
@@ -150,15 +154,17 @@ def main() -> None:
     for note in notes:
         print(f"  unavailable: {note}")
     print(f"  {baseline_note}")
-    print(f"{'detector':34} {'median':>8} {'mean':>8} {'p10':>8} {'p90':>8} {'found':>6} "
-          f"{'palm/f':>6} {'ratio':>6}")
+    print(f"{'detector':34} {'median':>8} {'mean':>8} {'p10':>8} {'p90':>8} {'cpu':>8} "
+          f"{'found':>6} {'palm/f':>6} {'ratio':>6}")
     for r in rows:
         palm = "" if r["palm_runs_per_frame"] is None else f"{r['palm_runs_per_frame']:.2f}"
         print(f"{r['detector']:34} {r['median_ms']:6.2f}ms {r['mean_ms']:6.2f}ms "
-              f"{r['p10_ms']:6.2f}ms {r['p90_ms']:6.2f}ms {r['frames_with_keypoints']:6.0%} "
+              f"{r['p10_ms']:6.2f}ms {r['p90_ms']:6.2f}ms {r['cpu_ms']:6.2f}ms "
+              f"{r['frames_with_keypoints']:6.0%} "
               f"{palm:>6} {r['ratio']:6.2f}")
-    print("ratio: median over the baseline's median; p10 is the least disturbed decile on a "
-          "shared machine; palm/f: palm detector runs per frame")
+    print("ratio: median over the baseline's median; p10: the least disturbed decile on a "
+          "shared machine; cpu: process CPU time per frame, all threads; palm/f: palm "
+          "detector runs per frame")
 
 
 if __name__ == "__main__":
