@@ -3,7 +3,6 @@ and color-markers → marker-depth against the synthetic truth over a full trial
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
