@@ -7,9 +7,10 @@ palm → rotated hand ROI, a 224 px affine crop, landmark projection back to the
 handedness, metric world landmarks, and tracking, where the last frame's landmarks give the next
 ROI and the palm detector runs only when a hand is lost or its presence score drops.
 
-Why not mediapipe itself: on a 2-core clinic box it pulls in its own graph runtime and OpenCV
-build, and a fixed number of threads; here each model is one onnxruntime session with one
-intra-op thread by default, so detector and recorder do not fight over the cores.
+Why not mediapipe itself: it pulls in its own graph runtime, executor threads and OpenCV build
+(and its last release with these models pins old dependencies); here each model is one
+onnxruntime session with one intra-op thread by default, so on a 2-core clinic box detector
+and recorder do not fight over the cores.
 
 Conventions match `mediapipe-hands` so the two can be swapped: keypoints are named as
 `types.HAND_LANDMARKS` (`index_finger_tip` answers to `index_tip` too), pixel centres are
@@ -39,6 +40,8 @@ HANDS = ("any", "left", "right")
 #: MediaPipe's handedness model answers "is this the left hand of a mirrored image?"; in an
 #: unmirrored image that is the subject's right hand.
 _SIDE_OF_LEFT_SCORE = ("left", "right")  # (score < 0.5, score ≥ 0.5)
+#: hand_landmark_tracking_cpu.pbtxt: AssociationNormRectCalculator min_similarity_threshold
+_SAME_HAND_IOU = 0.5
 
 OPTIONS = {
     "model": Option(str, "lite", "palm and landmark models: lite (fast) or full"),
@@ -91,7 +94,6 @@ class Hand:
     world_m: np.ndarray  # (21, 3) metres, hand-centred
     presence: float
     left_score: float  # MediaPipe's "Left" probability (mirrored-image convention)
-    roi: geo.Roi  # the crop the landmarks came from
     next_roi: geo.Roi  # where to look in the next frame
 
     @property
@@ -162,10 +164,6 @@ class OnnxHands:
     def close(self) -> None:
         self._tracked = []
 
-    def reset(self) -> None:
-        """Forget the tracked hands (a new clip or a cut)."""
-        self._tracked = []
-
     # -- the pipeline ----------------------------------------------------------------------
 
     def hands(self, image: np.ndarray) -> list[Hand]:
@@ -177,7 +175,7 @@ class OnnxHands:
         if len(rois) < self.max_hands:
             for candidate in self.palm_rois(image):
                 # a tracked hand wins over a new detection of the same hand
-                if all(geo.roi_iou(candidate, r) <= 0.5 for r in rois):
+                if all(geo.roi_iou(candidate, r) <= _SAME_HAND_IOU for r in rois):
                     rois.append(candidate)
             rois = rois[:self.max_hands]
         found = [h for h in (self.landmarks(image, roi) for roi in rois) if h is not None]
@@ -214,7 +212,7 @@ class OnnxHands:
         return Hand(landmarks=xy,
                     world_m=geo.rotate_world(world.reshape(21, 3).astype(np.float64),
                                              roi.rotation),
-                    presence=presence, left_score=float(left.reshape(-1)[0]), roi=roi,
+                    presence=presence, left_score=float(left.reshape(-1)[0]),
                     next_roi=geo.landmarks_roi(xy))
 
 

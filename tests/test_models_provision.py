@@ -82,7 +82,8 @@ def test_cli_bad_wheels_exit_2_with_one_line(tmp_path):
     notzip.write_text("not a zip")
     result = run("models", "provision", "--from-wheel", notzip, "--data-dir", tmp_path / "m")
     assert result.exit_code == 2
-    assert result.output.strip().splitlines() == [f"edge-agent: error: {notzip}: not a wheel (zip) file"]
+    assert result.output.strip().splitlines() == [
+        f"edge-agent: error: {notzip}: not a wheel (zip) file"]
 
     newer = make_wheel(tmp_path / "mediapipe-0.10.30.whl", {})
     result = run("models", "provision", "--from-wheel", newer, "--data-dir", tmp_path / "m")
