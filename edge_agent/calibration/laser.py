@@ -658,6 +658,7 @@ class LaserResult:
     initial: np.ndarray
     refined: np.ndarray
     sigma: dict[str, Any]
+    sigma_x: np.ndarray  # per parameter of `refined`, 0 where fixed
     rms_px: float
     n_samples: int
     n_planes: int
@@ -749,20 +750,25 @@ def check_solution(samples: LaserSamples, x: np.ndarray) -> str | None:
     return None
 
 
-def _canonical_beam(samples: LaserSamples, x: np.ndarray) -> np.ndarray:
-    """The beam sense is not observable (the same line); report the one with the spot ahead."""
-    _, _, lam = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)
+def canonical(samples: LaserSamples, x: np.ndarray) -> np.ndarray:
+    """One representative of equivalent parameter vectors: angles wrapped to (-pi, pi], the
+    camera's phi in [-pi/2, pi/2], and the beam sense with the spot ahead of the pointer (the
+    sense is not observable: both senses are the same line)."""
     x = x.copy()
+    x[I_EULER] = euler_zyx(rot_zyx(*x[I_EULER]))
+    _, _, lam = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)
+    d = laser_direction(x[I_LTH], x[I_LPH])
     if np.median(lam) < 0:
-        x[I_LTH] += math.pi
-        x[I_LPH] = math.pi - x[I_LPH]
-    x[I_LTH] = math.atan2(math.sin(x[I_LTH]), math.cos(x[I_LTH]))
+        d = -d
+    x[I_LTH] = math.atan2(d[1], d[0])
+    x[I_LPH] = math.acos(max(-1.0, min(1.0, d[2])))
     return x
 
 
-def sigma_dict(samples: LaserSamples, x: np.ndarray, free: np.ndarray) -> dict[str, Any]:
-    """Standard deviations from the Jacobian, scaled by the residual variance, propagated to
-    every reported quantity (fixed parameters get 0)."""
+def sigmas(samples: LaserSamples, x: np.ndarray,
+           free: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+    """Standard deviations from the Jacobian, scaled by the residual variance: per parameter
+    (vector, 0 where fixed) and propagated to every reported quantity (the sigma P object)."""
     n_planes = samples.n_planes
     args = (samples.R_BE, samples.p_BE_mm, samples.plane, n_planes)
     def batch_res(xb):
@@ -776,7 +782,9 @@ def sigma_dict(samples: LaserSamples, x: np.ndarray, free: np.ndarray) -> dict[s
     cov = s2 * np.linalg.pinv(J.T @ J)
     G = _complex_step_jacobian(lambda xx: _derived(xx, n_planes), x, free)
     var = np.einsum("ij,jk,ik->i", G, cov, G)
-    return _unflatten(np.sqrt(np.clip(var, 0, None)), n_planes)
+    sigma_x = np.zeros(len(x))
+    sigma_x[free] = np.sqrt(np.clip(np.diag(cov), 0, None))
+    return _unflatten(np.sqrt(np.clip(var, 0, None)), n_planes), sigma_x
 
 
 def _fixed_list(x: np.ndarray, free: np.ndarray, n_planes: int, distortion: str,
@@ -844,9 +852,10 @@ def calibrate(samples: LaserSamples, image_size: tuple[int, int], *,
         raise LaserCalibrationError(
             "refinement found no physical solution (" + "; ".join(
                 f"{s['start']}: {s['rejected']}" for s in starts) + ")")
-    best = _canonical_beam(samples, best)
+    best = canonical(samples, best)
+    sigma, sigma_x = sigmas(samples, best, free)
     result = LaserResult(
-        initial=x_cf, refined=best, sigma=sigma_dict(samples, best, free), rms_px=best_rms,
+        initial=x_cf, refined=best, sigma=sigma, sigma_x=sigma_x, rms_px=best_rms,
         n_samples=len(samples), n_planes=n_planes, free=free,
         fixed=_fixed_list(best, free, n_planes, distortion, principal_point is not None),
         image_size=(int(w), int(h)), starts=starts, elapsed_s=time.perf_counter() - t0)

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .laser import (I_EULER, I_FU, I_PLANES, I_T, LaserCalibrationError, LaserSamples,
-                    calibrate, laser_direction, make_vector, project, rot_zyx)
+from .laser import (I_EULER, I_FU, I_PLANES, I_T, PARAM_NAMES, LaserCalibrationError,
+                    LaserSamples, calibrate, laser_direction, make_vector, project, rot_zyx)
 
 IMAGE_SIZE = (640, 480)
 #: The chapter's principal point, fixed for one plane; our image centre would be (319.5, 239.5)
@@ -195,22 +195,27 @@ class TrialStats:
     refined: dict[str, float]
     fu_rmse: float  # px, refined
     fu_sigma_rms: float  # px, RMS of the reported sigma of fu
+    #: per free parameter: RMS error of the refined value over the RMS of its sigma
+    sigma_ratio: dict[str, float]
     failures: int
     mean_time_s: float
+    max_time_s: float
 
     def as_dict(self) -> dict[str, Any]:
         return {"planes": self.n_planes, "noise_px": self.noise_px, "trials": self.trials,
                 "closed_form_pct": self.closed_form, "refined_pct": self.refined,
                 "fu_rmse_px": self.fu_rmse, "fu_sigma_rms_px": self.fu_sigma_rms,
-                "failures": self.failures, "mean_time_s": self.mean_time_s}
+                "sigma_ratio": self.sigma_ratio, "failures": self.failures,
+                "mean_time_s": self.mean_time_s, "max_time_s": self.max_time_s}
 
 
 def run_trials(n_planes: int, noise_px: float, trials: int, seed: int = 0) -> TrialStats:
     """`trials` independent simulations (new poses, new noise) and calibrations."""
     truth = seed_truth(n_planes)
     rng = np.random.default_rng([seed, n_planes, int(round(noise_px * 1000))])
-    cf, rf, fu_err, fu_sig, times = [], [], [], [], []
+    cf, rf, errors, sig, times = [], [], [], [], []
     failures = 0
+    angles = [9, 10, 11, 15, 16]
     for _ in range(trials):
         samples, _ = generate_samples(truth, n_planes, ORIENTATIONS[n_planes], rng, noise_px)
         try:
@@ -221,18 +226,27 @@ def run_trials(n_planes: int, noise_px: float, trials: int, seed: int = 0) -> Tr
             continue
         cf.append(relative_errors(res.initial, truth))
         rf.append(relative_errors(res.refined, truth))
-        fu_err.append(res.refined[I_FU] - truth[I_FU])
-        fu_sig.append(res.sigma["fu"])
+        err = res.refined - truth
+        err[angles] = np.arctan2(np.sin(err[angles]), np.cos(err[angles]))
+        errors.append(err)
+        sig.append(res.sigma_x)
+        free = res.free
         times.append(res.elapsed_s)
 
     def mean(rows: list[dict[str, float]]) -> dict[str, float]:
         return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
 
+    rmse = np.sqrt(np.mean(np.square(errors), axis=0)) if errors else np.full(len(truth), np.nan)
+    sig_rms = np.sqrt(np.mean(np.square(sig), axis=0)) if sig else np.full(len(truth), np.nan)
+    names = list(PARAM_NAMES) + [f"a{k + 1}_{c}" for k in range(n_planes) for c in "xyz"]
+    ratio = {names[i]: float(rmse[i] / sig_rms[i]) for i in range(len(truth))
+             if errors and free[i] and noise_px > 0 and sig_rms[i] > 0}
     return TrialStats(
         n_planes=n_planes, noise_px=noise_px, trials=trials, closed_form=mean(cf),
-        refined=mean(rf), fu_rmse=float(np.sqrt(np.mean(np.square(fu_err)))) if fu_err else math.nan,
-        fu_sigma_rms=float(np.sqrt(np.mean(np.square(fu_sig)))) if fu_sig else math.nan,
-        failures=failures, mean_time_s=float(np.mean(times)) if times else math.nan)
+        refined=mean(rf), fu_rmse=float(rmse[I_FU]), fu_sigma_rms=float(sig_rms[I_FU]),
+        sigma_ratio=ratio, failures=failures,
+        mean_time_s=float(np.mean(times)) if times else math.nan,
+        max_time_s=float(np.max(times)) if times else math.nan)
 
 
 def format_table(stats: list[TrialStats]) -> str:
