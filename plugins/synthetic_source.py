@@ -2,10 +2,10 @@
 
 It behaves like a camera on the host clock so the recorder, the demo and the benchmarks run
 the same code path as with a webcam: frames are due at `start_ns + k/fps`, a frame is
-rendered before it is due and stamped on the host clock when it arrives: when it is handed out
-to a reader waiting for it, or at its due time when the reader comes late and the frame has
-been waiting in the queue (a camera's host stamp is its arrival, not the moment someone reads
-it; stamping late reads would fake speeds). A reader that falls behind by more than the queue
+rendered before it is due and stamped with its arrival on the host clock, which is its due
+time, whether the reader was already waiting (and woke up a little late: a thread's wake-up
+latency under load is not the camera's) or came late and found it in the queue. A camera's
+host stamp is its arrival, not the moment someone reads it; stamping reads would fake speeds. A reader that falls behind by more than the queue
 loses frames (gaps in `seq`) as it would with a real driver's small buffer queue. Scene time 0
 is `start_ns`, so a trigger emulator given the same `start_ns` cues GO exactly at
 `go_times_ns()`.
@@ -94,10 +94,9 @@ class SyntheticSource:
             time.sleep(max(timeout_s, 0.0))
             return None
         self._ready = None
-        if wait_ns <= 0:  # it arrived at its due time and waited in the queue, as in a driver
-            return self._hand_out(frame, self._due_ns(k))
-        time.sleep(wait_ns / 1e9)
-        return self._hand_out(frame, time.monotonic_ns())
+        if wait_ns > 0:
+            time.sleep(wait_ns / 1e9)
+        return self._hand_out(frame, self._due_ns(k))
 
     def close(self) -> None:
         self._ready = None

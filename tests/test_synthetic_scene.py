@@ -175,8 +175,15 @@ def test_source_realtime_paces_frames_without_busy_waiting(provider):
     src = provider.create({"fps": 60, "width": 160, "height": 120, "trials": 1}, ctx())
     src.open()
     cpu0, wall0 = time.process_time(), time.monotonic()
-    ts = [src.read(1.0).t_ns for _ in range(30)]
+    ts, late_ns = [], []
+    for _ in range(30):
+        f = src.read(1.0)
+        late_ns.append(time.monotonic_ns() - f.t_ns)
+        ts.append(f.t_ns)
     wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
+    # stamped with the arrival (due) time, never handed out before it
+    assert ts == [src.start_ns + round(k * 1e9 / 60) for k in range(30)]
+    assert min(late_ns) >= 0
     gaps = np.diff(ts) / 1e6
     assert np.median(gaps) == pytest.approx(1000 / 60, abs=1.5)
     assert ts[0] - src.start_ns < 10_000_000  # the first frame is due at open() and on time
