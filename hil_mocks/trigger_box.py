@@ -2,10 +2,12 @@
 
 The box's counter is `micros()`: unsigned 32-bit, wrapping, running `drift_ppm` fast against
 the host clock and starting at `start_us` (by default five seconds before the wrap, so any test
-longer than that crosses it). A line is stamped with the counter when it falls due and written
-up to `jitter_us` later (interrupt latency, UART queue); the truth log keeps both host times
-(`event_ns`: the instant the counter value belongs to; `sent_ns`: right before the write), so
-the agent can be checked against either.
+longer than that crosses it). An edge or cue latches the counter at its scheduled host time,
+as an interrupt would, and its line is written up to `jitter_us` later (firmware, UART queue),
+or later still when the emulator thread is descheduled; lines leave in order. The truth log
+keeps both host times (`event_ns`: the instant the counter value belongs to, i.e. the
+schedule; `sent_ns`: right before the write), so the agent can be checked against either, and
+a scene sharing `go_schedule_ns` moves exactly at the box's GO.
 
 Usage::
 
@@ -107,16 +109,16 @@ class TriggerBox(EmulatorThread):
             self._push(self._next_ttl_ns, "T")
             self._next_ttl_ns += self.ttl_interval_ns  # type: ignore[operator]
         while self._queue and self._queue[0][0] <= now_ns:
-            _, _, kind, line = heapq.heappop(self._queue)
+            due_ns, _, kind, line = heapq.heappop(self._queue)
             if line is None:
-                line = self._stamp(kind, time.monotonic_ns())
+                # The counter is latched at the edge (an interrupt), however late this thread
+                # woke; the line leaves up to jitter_us later, in order (one UART).
+                line = self._stamp(kind, due_ns)
                 if line is None:
                     continue
-                if self.jitter_us:
-                    # Stamped now, written a little later: the firmware's latency. One UART:
-                    # lines leave in the order they were stamped.
-                    delay = int(self._rng.uniform(0.0, self.jitter_us) * 1000)
-                    self._fifo_ns = max(self._fifo_ns, line.event_ns + delay)
+                delay = int(self._rng.uniform(0.0, self.jitter_us) * 1000) if self.jitter_us else 0
+                self._fifo_ns = max(self._fifo_ns, due_ns + delay)
+                if self._fifo_ns > now_ns:
                     self._order += 1
                     heapq.heappush(self._queue, (self._fifo_ns, self._order, kind, line))
                     continue
