@@ -83,3 +83,49 @@ pre_roll_s = 0.4
             assert store.metrics(t["id"])["peak_speed_mm_s"] > 0
         assert store.mark_unfinished_incomplete() == 1
         assert store.trials(1)[2]["status"] == "incomplete"
+
+
+def test_sigterm_ends_the_current_trial_cleanly(tmp_path):
+    from hil_mocks.synthetic_scene import MIN_PERIOD_S, Scenario
+
+    scenario = Scenario(n_trials=2, period_s=MIN_PERIOD_S, first_go_s=0.5, seed=1)
+    (tmp_path / "cam.json").write_text(json.dumps(scenario.camera_calibration(320, 240)))
+    start_ns = time.monotonic_ns() + int(3e9)
+    (tmp_path / "agent.toml").write_text(f"""
+[store]
+path = "term.db"
+[source]
+plugin = "synthetic"
+width = 320
+height = 240
+trials = 2
+period_s = {MIN_PERIOD_S}
+first_go_s = 0.5
+start_ns = {start_ns}
+[estimator]
+plugin = "marker-depth"
+calibration = "cam.json"
+[session]
+trial_duration_s = 4.0
+pre_roll_s = 0.3
+""")
+    proc = subprocess.Popen([sys.executable, "-m", "edge_agent", "record", "--config",
+                             str(tmp_path / "agent.toml")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _sleep_until(start_ns + int(0.5e9))
+        proc.send_signal(signal.SIGUSR1)
+        _sleep_until(start_ns + int(2.0e9))
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    with Store(tmp_path / "term.db") as store:
+        (trial,) = store.trials(1)
+        assert trial["status"] == "complete" and trial["end_reason"] == "stop requested"
+        assert 1.3e9 < trial["end_t_ns"] - trial["go_t_ns"] < 2.5e9
+        kinds = [e["kind"] for e in store.events(trial["id"])]
+        assert kinds[0] == "go" and kinds[-1] == "stop"
+        assert store.metrics(trial["id"])["reaction_time_s"] > 0.2
