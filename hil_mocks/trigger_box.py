@@ -70,6 +70,7 @@ class TriggerBox(EmulatorThread):
         self.truth: list[TruthLine] = []
         self.commands: list[tuple[int, bytes]] = []  # (host ns read, line) from the agent
         self.unknown_commands = 0
+        self.answer_pings = True  # False: firmware that hung but still holds the port open
         self._seq = {"T": 0, "GO": 0}
         self._rx = b""
         # (deadline ns, order, kind, stamped line or None while not yet due)
@@ -159,7 +160,7 @@ class TriggerBox(EmulatorThread):
             self.commands.append((t_ns, cmd))
             if cmd == b"GO":
                 self._push(t_ns + int(self.go_delay_us * 1000), "GO")
-            elif cmd.startswith(b"PING,") and len(cmd) > 5:
+            elif cmd.startswith(b"PING,") and len(cmd) > 5 and self.answer_pings:
                 # Answer at once: the PONG's counter value is read as it is written.
                 line = self._stamp("PONG", time.monotonic_ns(), cmd[5:].decode("ascii", "replace"))
                 if line is not None:

@@ -136,3 +136,20 @@ def test_missing_port_fails_at_start_with_the_path(host, tmp_path):
         dev.start()
     with pytest.raises(PluginError, match="disconnected"):
         dev.send_go()
+
+
+def test_a_box_that_stops_answering_pings_counts_as_lost(host):
+    sink = Sink()
+    with TriggerBox() as box:
+        dev = make_trigger(host, box.port, sink, ping_interval_s=0.1, reconnect_max_s=0.2)
+        dev.start()
+        try:
+            assert wait_for(lambda: dev.stats.get("pongs", 0) >= 2, 2)
+            box.answer_pings = False
+            assert wait_for(lambda: sink.kinds("error"), 3)
+            assert "no PONG" in sink.kinds("error")[0].detail
+            box.answer_pings = True
+            assert wait_for(lambda: dev.stats.get("reconnects", 0) == 1, 3)
+        finally:
+            dev.close()
+    assert len(sink.kinds("error")) == 1
