@@ -154,3 +154,254 @@ def laser_simulate(trials: int, noise: str, planes: str, seed: int, as_json: boo
     click.echo(laser_sim.format_table(stats))
     click.echo("fu sd/σ: RMS error of the refined fu over the RMS of its reported sigma "
                "(1 = the sigmas match the spread).")
+
+
+# -- chessboard / ChArUco -----------------------------------------------------------------------
+
+
+@calibrate.command("chessboard")
+@click.option("--images", "images_glob", default=None, help="Glob of board images.")
+@click.option("--pattern", required=True,
+              help="CxR: inner corners of a chessboard, or squares of a ChArUco board.")
+@click.option("--square-mm", required=True, type=float, help="Square side, mm.")
+@click.option("--out", required=True, type=click.Path(path_type=Path, dir_okay=False),
+              help="Camera calibration JSON (DESIGN §8).")
+@click.option("--charuco", is_flag=True, help="The board is a ChArUco board.")
+@click.option("--dict", "dictionary", default="DICT_4X4_50", show_default=True,
+              help="ArUco dictionary of the ChArUco board.")
+@click.option("--marker-mm", type=float, default=None, help="ChArUco marker side, mm.")
+@click.option("--table-image", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="An image of the board lying on the table: adds T_table_cam.")
+@click.option("--source", "source_name", default=None,
+              help="Grab views from this live source plugin instead of --images.")
+@click.option("--config", "config_path", type=click.Path(path_type=Path, dir_okay=False),
+              default=None, help="Config whose [source] table gives the source's options.")
+@click.option("--views", "target_views", default=15, show_default=True, type=click.IntRange(3),
+              help="Live source: views to collect.")
+@click.option("--min-coverage", default=0.6, show_default=True, type=click.FloatRange(0, 1),
+              help="Live source: image fraction the boards must cover before stopping.")
+@click.option("--max-frames", default=3000, show_default=True, type=click.IntRange(1),
+              help="Live source: give up after this many frames.")
+@click.option("--save-dir", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Live source: keep the accepted views as PNG files here.")
+@click.option("--max-blur-px", default=5.0, show_default=True, type=float,
+              help="Reject chessboard views whose edges are wider than this (px).")
+@click.option("--db", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Also store the calibration in this database (kind 'camera').")
+@click.option("--name", default="", help="Name stored with the calibration (default: file stem).")
+@click.option("--json", "as_json", is_flag=True, help="Print the calibration JSON.")
+def chessboard(images_glob: str | None, pattern: str, square_mm: float, out: Path, charuco: bool,
+               dictionary: str, marker_mm: float | None, table_image: Path | None,
+               source_name: str | None, config_path: Path | None, target_views: int,
+               min_coverage: float, max_frames: int, save_dir: Path | None, max_blur_px: float,
+               db: Path | None, name: str, as_json: bool) -> None:
+    """Camera intrinsics from board images (findChessboardCornersSB, calibrateCamera)."""
+    from .calibration import board as board_mod
+
+    try:
+        cols, rows = board_mod.parse_pattern(pattern)
+        spec = board_mod.BoardSpec(cols, rows, square_mm, charuco=charuco, marker_mm=marker_mm,
+                                   dictionary=dictionary)
+    except board_mod.BoardError as exc:
+        fail_usage(str(exc))
+    if (images_glob is None) == (source_name is None and config_path is None):
+        fail_usage("give either --images GLOB or --source NAME / --config FILE")
+    detector = board_mod.Detector(spec)
+    if images_glob is not None:
+        views, rejected, size = _views_from_images(images_glob, spec, detector, max_blur_px)
+    else:
+        views, rejected, size = _views_from_source(source_name, config_path, spec, detector,
+                                                   max_blur_px, target_views, min_coverage,
+                                                   max_frames, save_dir)
+    try:
+        cal = board_mod.calibrate_views(views, size, rejected=rejected)
+    except board_mod.BoardError as exc:
+        fail_usage(str(exc))
+    if images_glob is None and cal.coverage < min_coverage:
+        cal.warnings.append(f"coverage {100 * cal.coverage:.0f}% is below the "
+                            f"--min-coverage target {100 * min_coverage:.0f}%")
+    doc = cal.to_json(spec)
+    if table_image is not None:
+        doc["T_table_cam"] = _table_pose(table_image, size, detector, cal)
+    write_json(out, doc)
+    if db is not None:
+        store_calibration(db, "camera", doc, name or out.stem)
+    if as_json:
+        emit_json(doc)
+    else:
+        K = cal.K
+        click.echo(f"{len(cal.views)} views ({len(cal.rejected)} rejected) of {spec.label}: "
+                   f"RMS {cal.rms_px:.3f} px, coverage {100 * cal.coverage:.0f}%, "
+                   f"pose diversity {cal.diversity_deg:.0f}°")
+        click.echo(f"  fx, fy {K[0, 0]:.2f}, {K[1, 1]:.2f} px   cx, cy {K[0, 2]:.2f}, "
+                   f"{K[1, 2]:.2f} px")
+        click.echo("  dist k1, k2, p1, p2, k3 " + ", ".join(f"{v:.5f}" for v in cal.dist))
+        for r in cal.rejected:
+            click.echo(f"  rejected {r['image']}: {r['reason']}")
+    for w in cal.warnings:
+        click.echo(f"warning: {w}", err=True)
+
+
+def _views_from_images(images_glob: str, spec, detector, max_blur_px: float):
+    import glob
+
+    import cv2
+
+    from .calibration import board as board_mod
+
+    files = sorted(glob.glob(os.path.expanduser(images_glob), recursive=True))
+    files = [f for f in files if os.path.isfile(f)]
+    if not files:
+        fail_usage(f"--images {images_glob!r}: no files match")
+    views, rejected, size = [], [], None
+    for f in files:
+        img = cv2.imread(f, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            rejected.append({"image": f, "reason": "cannot read image"})
+            continue
+        this = (img.shape[1], img.shape[0])
+        if size is None:
+            size = this
+        elif this != size:
+            rejected.append({"image": f, "reason": f"image size {this[0]}x{this[1]} differs "
+                             f"from {size[0]}x{size[1]}"})
+            continue
+        det, why = detector.detect(img)
+        why = why if det is None else board_mod.blur_reason(det, max_blur_px)
+        if why:
+            rejected.append({"image": f, "reason": why})
+            continue
+        views.append(board_mod.View(f, det))
+    if size is None:
+        fail_usage(f"--images {images_glob!r}: none of the {len(files)} files is a readable image")
+    if not views:
+        found = [r for r in rejected if not r["reason"].startswith("board not found")]
+        if not found:
+            fail_usage(f"{spec.label}: board not found in any of the {len(files)} images "
+                       "(check --pattern: a chessboard counts inner corners)")
+    return views, rejected, size
+
+
+def _views_from_source(source_name, config_path, spec, detector, max_blur_px, target_views,
+                       min_coverage, max_frames, save_dir):
+    import cv2
+
+    from .calibration import board as board_mod
+    from .types import DeviceLost, SourceEnded
+
+    source, label = _open_source(source_name, config_path)
+    views, rejected, size, n_frames = [], [], None, 0
+    timeouts = 0
+    try:
+        while n_frames < max_frames:
+            try:
+                frame = source.read(1.0)
+            except SourceEnded:
+                break
+            except DeviceLost as exc:
+                fail_runtime(f"source {label}: device lost: {exc}")
+            if frame is None:
+                timeouts += 1
+                if timeouts >= 10:
+                    fail_runtime(f"source {label}: no frame for 10 s")
+                continue
+            timeouts = 0
+            n_frames += 1
+            gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY) if frame.image.ndim == 3 \
+                else frame.image
+            size = size or (gray.shape[1], gray.shape[0])
+            det, why = detector.detect(gray)
+            if det is None or board_mod.blur_reason(det, max_blur_px):
+                continue
+            if not _is_new_view(det, views, size):
+                continue
+            view_name = f"{label}#{frame.seq}"
+            if save_dir is not None:
+                save_dir.mkdir(parents=True, exist_ok=True)
+                path = save_dir / f"view_{len(views):03d}_seq{frame.seq}.png"
+                cv2.imwrite(str(path), frame.image)
+                view_name = str(path)
+            views.append(board_mod.View(view_name, det))
+            cov = board_mod.coverage(views, size)
+            click.echo(f"view {len(views)}: coverage {100 * cov:.0f}%", err=True)
+            if len(views) >= target_views and cov >= min_coverage:
+                break
+    finally:
+        source.close()
+    if not views:
+        fail_usage(f"{spec.label}: board not found in any of the {n_frames} frames from source "
+                   f"{label}")
+    return views, rejected, size
+
+
+def _is_new_view(det, views, size) -> bool:
+    """A view adds information only if the board moved: mean corner displacement against every
+    kept view of at least 5% of the image diagonal (either corner order)."""
+    import numpy as np
+
+    limit = 0.05 * math.hypot(*size)
+    pts = det.image_points
+    for v in views:
+        other = v.detection.image_points
+        if len(other) != len(pts):
+            continue
+        d = min(np.mean(np.linalg.norm(pts - other, axis=1)),
+                np.mean(np.linalg.norm(pts - other[::-1], axis=1)))
+        if d < limit:
+            return False
+    return True
+
+
+def _open_source(source_name: str | None, config_path: Path | None):
+    from . import config as config_mod
+    from .plugins import PluginUnavailable
+    from .types import PluginContext, PluginError
+
+    host = get_host()
+    options: dict[str, Any] = {}
+    base = Path.cwd()
+    if config_path is not None:
+        try:
+            cfg = config_mod.load(config_path, host)
+        except config_mod.ConfigError as exc:
+            fail_usage(str(exc))
+        base = cfg.base_dir
+        if source_name is None or source_name == cfg.source.plugin:
+            source_name, options = cfg.source.plugin, dict(cfg.source.options)
+    try:
+        provider = host.get("source", source_name)
+    except KeyError as exc:
+        fail_usage(f"--source: {exc.args[0]}")
+    missing = [k for k, o in provider.options.items() if o.required and k not in options]
+    if missing:
+        fail_usage(f"source {source_name!r} needs option {missing[0]!r}: give it in the "
+                   "config's [source] table (--config)")
+    ctx = PluginContext(config_dir=base, data_dir=base)
+    try:
+        source = provider.create(options, ctx)
+        source.open()
+    except PluginUnavailable as exc:
+        fail_usage(str(exc))
+    except (PluginError, OSError) as exc:
+        fail_runtime(f"source {source_name}: {exc}")
+    return source, source_name
+
+
+def _table_pose(path: Path, size, detector, cal) -> list[list[float]]:
+    import cv2
+
+    from .calibration import board as board_mod
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        fail_usage(f"--table-image {path}: cannot read image")
+    if (img.shape[1], img.shape[0]) != tuple(size):
+        fail_usage(f"--table-image {path}: image size {img.shape[1]}x{img.shape[0]} differs "
+                   f"from the calibration images ({size[0]}x{size[1]})")
+    det, why = detector.detect(img)
+    if det is None:
+        fail_usage(f"--table-image {path}: {why}")
+    try:
+        return board_mod.table_pose(det, cal.K, cal.dist).tolist()
+    except board_mod.BoardError as exc:
+        fail_usage(str(exc))
