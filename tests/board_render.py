@@ -149,4 +149,4 @@ def register_sources(register):
     register("board-camera", BoardCamera, summary="test camera showing a chessboard",
              options={"cols": Option(int, 9, ""), "rows": Option(int, 6, ""),
                       "square_mm": Option(float, 25.0, ""), "seed": Option(int, 0, ""),
-                      "n_poses": Option(int, 30, ""), "frames_per_pose": Option(int, 3, "")})
+                      "n_poses": Option(int, 20, ""), "frames_per_pose": Option(int, 2, "")})

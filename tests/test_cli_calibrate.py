@@ -1,0 +1,170 @@
+"""`edge-agent calibrate ...` end to end: files in, contract JSON out, exit codes."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import board_render as br
+from edge_agent import cli as cli_mod
+from edge_agent import cli_calibrate  # noqa: F401  (registers the calibrate group)
+from edge_agent.calibration import laser as L
+from edge_agent.calibration import laser_sim as sim
+from edge_agent.calibration.board import BoardSpec
+from edge_agent.cli import cli
+from edge_agent.plugins import PluginHost
+from edge_agent.store import Store
+
+
+def run(*args):
+    return CliRunner().invoke(cli, list(map(str, args)))
+
+
+def _fail_line(res):
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 2, res.output
+    assert len(lines) == 1 and lines[0].startswith("edge-agent: error: "), res.output
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def board_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("board")
+    renderer = br.Renderer(BoardSpec(9, 6, 25.0))
+    rng = np.random.default_rng(3)
+    for i, pose in enumerate(renderer.poses(12, rng)):
+        cv2.imwrite(str(d / f"view_{i:02d}.png"), renderer.render(*pose, rng=rng))
+    cv2.imwrite(str(d / "view_blur.png"), renderer.render(*renderer.poses(1, rng)[0],
+                                                          blur_sigma=3.5))
+    cv2.imwrite(str(d / "empty.png"), np.full((480, 640, 3), 128, np.uint8))
+    table = d / "table"
+    table.mkdir()
+    cv2.imwrite(str(table / "table.png"), renderer.render(np.array([2.6, 0.1, 0.05]),
+                                                          np.array([-100.0, -60.0, 600.0])))
+    return d
+
+
+def test_chessboard_from_images_writes_the_camera_json(board_dir, tmp_path):
+    out, db = tmp_path / "cam.json", tmp_path / "s.db"
+    res = run("calibrate", "chessboard", "--images", board_dir / "*.png", "--pattern", "9x6",
+              "--square-mm", 25, "--out", out, "--table-image", board_dir / "table" / "table.png",
+              "--db", db)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    for key in ("image_size", "K", "dist", "rms_px", "per_view_rms_px", "T_table_cam",
+                "coverage", "rejected", "warnings"):
+        assert key in doc
+    K = np.asarray(doc["K"])
+    assert K[0, 0] == pytest.approx(br.K_TRUE[0, 0], rel=0.003)
+    reasons = {r["image"].rsplit("/", 1)[-1]: r["reason"] for r in doc["rejected"]}
+    assert reasons["view_blur.png"].startswith("blur")
+    assert reasons["empty.png"] == "board not found"
+    assert len(doc["per_view_rms_px"]) == 12 and np.shape(doc["T_table_cam"]) == (4, 4)
+    assert "view_blur.png: blur" in res.output
+    with Store(db) as store:
+        assert store.latest_calibration("camera")["K"] == doc["K"]
+
+
+def test_chessboard_bad_input_is_one_clear_line(board_dir, tmp_path):
+    out = tmp_path / "c.json"
+    line = _fail_line(run("calibrate", "chessboard", "--images", tmp_path / "none*.png",
+                          "--pattern", "9x6", "--square-mm", 25, "--out", out))
+    assert "no files match" in line
+    line = _fail_line(run("calibrate", "chessboard", "--images", board_dir / "empty.png",
+                          "--pattern", "9x6", "--square-mm", 25, "--out", out))
+    assert "board not found in any of the 1 images" in line
+    line = _fail_line(run("calibrate", "chessboard", "--images", board_dir / "*.png",
+                          "--pattern", "9by6", "--square-mm", 25, "--out", out))
+    assert "--pattern '9by6'" in line
+    line = _fail_line(run("calibrate", "chessboard", "--images", board_dir / "view_0[01].png",
+                          "--pattern", "8x6", "--square-mm", 25, "--out", out))
+    assert "board not found" in line
+    assert not out.exists()
+
+
+@pytest.fixture
+def board_host():
+    host = PluginHost(strict=True)
+    host.add(br, name="board-render", origin="tests")
+    cli_mod.set_host(host)
+    yield host
+    cli_mod.set_host(None)
+
+
+def test_chessboard_from_a_live_source_stops_at_good_coverage(board_host, tmp_path):
+    out, saved = tmp_path / "live.json", tmp_path / "views"
+    res = run("calibrate", "chessboard", "--source", "board-camera", "--pattern", "9x6",
+              "--square-mm", 25, "--out", out, "--views", 10, "--min-coverage", 0.4,
+              "--save-dir", saved)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert len(doc["views"]) == 10 and doc["coverage"] >= 0.4
+    assert sorted(p.name for p in saved.glob("*.png")) == sorted(
+        p.rsplit("/", 1)[-1] for p in doc["views"])
+    K = np.asarray(doc["K"])
+    assert K[0, 0] == pytest.approx(br.K_TRUE[0, 0], rel=0.01)
+
+
+def test_chessboard_unknown_source_is_a_usage_error(board_host, tmp_path):
+    line = _fail_line(run("calibrate", "chessboard", "--source", "nope", "--pattern", "9x6",
+                          "--square-mm", 25, "--out", tmp_path / "x.json"))
+    assert "unknown source 'nope'" in line and "board-camera" in line
+
+
+@pytest.fixture(scope="module")
+def samples_csv(tmp_path_factory):
+    path = tmp_path_factory.mktemp("laser") / "samples.csv"
+    samples, _ = sim.generate_samples(sim.seed_truth(2), 2, 4, np.random.default_rng(2), 0.5)
+    L.write_samples_csv(path, samples)
+    return path
+
+
+def test_laser_writes_the_contract_json_and_stores_it(samples_csv, tmp_path):
+    out, db = tmp_path / "laser.json", tmp_path / "s.db"
+    res = run("calibrate", "laser", samples_csv, "--image-size", "640x480", "--out", out,
+              "--db", db)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    assert set(doc) >= {"initial", "refined", "sigma", "rms_px", "n_samples", "fixed",
+                        "T_base_cam"}
+    assert doc["refined"]["fu"] == pytest.approx(550, rel=0.02)
+    assert "reprojection RMS" in res.output
+    with Store(db) as store:
+        assert store.latest_calibration("laser")["T_base_cam"] == doc["T_base_cam"]
+    res = run("calibrate", "laser", samples_csv, "--image-size", "640x480", "--out", out,
+              "--principal-point", "320,240", "--distortion", "radial", "--json")
+    doc = json.loads(res.output)
+    assert {f["name"] for f in doc["fixed"]} == {"u0", "v0", "alpha_c", "p1", "p2"}
+    assert doc["refined"]["u0"] == 320.0
+
+
+def test_laser_bad_input_names_the_line(samples_csv, tmp_path):
+    rows = samples_csv.read_text().splitlines()
+    rows[7] = rows[7].replace(rows[7].split(",")[-1], "x")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(rows) + "\n")
+    line = _fail_line(run("calibrate", "laser", bad, "--image-size", "640x480",
+                          "--out", tmp_path / "r.json"))
+    assert "line 8" in line and "'v'" in line
+    line = _fail_line(run("calibrate", "laser", samples_csv, "--image-size", "640",
+                          "--out", tmp_path / "r.json"))
+    assert "--image-size" in line
+    line = _fail_line(run("calibrate", "laser", tmp_path / "missing.csv", "--image-size",
+                          "640x480", "--out", tmp_path / "r.json"))
+    assert "cannot read" in line
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_laser_simulate_prints_the_table(tmp_path):
+    res = run("calibrate", "laser-simulate", "--trials", 2, "--noise", "0,1", "--json")
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.stdout)
+    assert [(r["planes"], r["noise_px"]) for r in rows] == [(1, 0.0), (1, 1.0), (2, 0.0), (2, 1.0)]
+    assert rows[0]["refined_pct"]["fu"] < 1e-6 and rows[1]["refined_pct"]["fu"] > 0
+    res = run("calibrate", "laser-simulate", "--trials", 1, "--noise", "1", "--planes", "2")
+    assert res.exit_code == 0 and "refined: fu" in res.stdout
+    assert "--planes" in _fail_line(run("calibrate", "laser-simulate", "--planes", "3"))
