@@ -265,7 +265,7 @@ def main() -> int:
           f"refit {cost['refit_us']:.0f} µs; one scipy Theil-Sen over just {cost['full_pairs']} "
           f"of them {cost['full_theil_sen_us']:.0f} µs "
           f"(ratio refit/scipy {cost['refit_us'] / cost['full_theil_sen_us']:.4f}); "
-          f"drift {cost['drift_ppm']:.2f} ppm (true -50)")
+          f"drift {cost['drift_ppm']:.2f} ppm (true +50)")
     if agent["lost"]:
         print(f"\nFAIL: the agent lost {agent['lost']} lines", file=sys.stderr)
         return 1

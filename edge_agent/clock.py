@@ -106,7 +106,7 @@ class ClockFit:
         """Forget everything: the device may have restarted its clock."""
         self._d0: float | None = None  # device reference, keeps the floats small
         self._h0 = 0
-        self._bins: deque[tuple[int, float, int]] = deque()  # (index, device, host) minima
+        self._bins: deque[tuple[int, float, float]] = deque()  # (bin, x, y) minima, from d0/h0
         self._probes: deque[tuple[int, _Probe]] = deque()  # shortest-RTT probe per bin
         self.n_pairs = 0
         self.n_probes_seen = 0
