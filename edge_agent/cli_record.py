@@ -18,6 +18,7 @@ from .export import session_export
 from .plugins import PluginUnavailable
 from .recorder import Recorder, RecorderError, TrialResult
 from .store import Store, StoreError
+from .systemd import Notifier
 from .types import CLINICAL_POINTS, PluginContext, PluginError, SourceEnded, canonical_name
 
 
@@ -55,8 +56,12 @@ def run_recorder(recorder: Recorder) -> list[TrialResult]:
 def record(config_path: Path) -> None:
     """Headless recording as configured. SIGTERM ends the current trial cleanly; SIGUSR1 cues GO."""
     cfg = _load_config(config_path)
-    recorder = Recorder(cfg, get_host())
-    results = run_recorder(recorder)
+    systemd = Notifier()
+    recorder = Recorder(cfg, get_host(), on_ready=systemd.ready, on_tick=systemd.heartbeat)
+    try:
+        results = run_recorder(recorder)
+    finally:
+        systemd.stopping()
     _print_results(results)
 
 

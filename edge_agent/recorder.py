@@ -72,12 +72,16 @@ class Recorder:
 
     def __init__(self, config: Config, host: PluginHost, *, workdir: Path | None = None,
                  go_schedule_ns: list[int] | None = None,
-                 source_factory: Callable[[PluginContext], Any] | None = None) -> None:
+                 source_factory: Callable[[PluginContext], Any] | None = None,
+                 on_ready: Callable[[], None] | None = None,
+                 on_tick: Callable[[], None] | None = None) -> None:
         self.config = config
         self.host = host
         self.workdir = workdir or config.store_path.parent
         self.go_schedule_ns = sorted(go_schedule_ns or [])
         self._source_factory = source_factory
+        self._on_ready = on_ready or (lambda: None)
+        self._on_tick = on_tick or (lambda: None)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.stop_requested = threading.Event()
         self.results: list[TrialResult] = []
@@ -127,6 +131,7 @@ class Recorder:
             self._open_devices(ctx)
             self._hook("session_started", session=self.session, config=cfg.snapshot())
             self._start_capture()
+            self._on_ready()
             self._loop()
         finally:
             self._shutdown()
@@ -220,6 +225,7 @@ class Recorder:
                 item = None
             if item is not None:
                 self._handle(item)
+            self._on_tick()
             now = time.monotonic_ns()
             self._run_schedule(now)
             if self.trial is not None and self._trial_due(now):
