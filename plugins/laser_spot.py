@@ -1,14 +1,17 @@
 """Detector "laser-spot": sub-pixel centre of a laser pointer's dot, for the laser calibration.
 
-The dot is small and strongly coloured, ambient light is neither: the score is the laser
+Finding the dot and measuring it are separate steps. To find it, the score is the laser
 colour's excess over the brighter of the other two channels (grey, white and skin-coloured
-surfaces score near zero however bright they are), a saturated core ringed by laser colour
-counts as full score (a white highlight without that ring does not), and a white top-hat (score minus its morphological opening with a disc wider than any
-dot) removes whatever coloured structure is larger than a dot and any slow illumination
-gradient. The peak must stand out both absolutely (`min_contrast`, DN) and against the frame's
-own top-hat noise (`min_snr`, robust sigma); the centre is the centroid of the top-hat above
-half the peak, weighted by its height over that level, in a window around the peak. A frame
-without a dot gives no keypoint rather than the best-looking pixel.
+surfaces score near zero however bright they are); a small saturated core ringed by laser
+colour counts as full score (a white highlight without that ring does not), large clipped
+areas count as nothing (one clipped channel fakes colour); a white top-hat (score minus its
+opening with a disc wider than any dot) removes coloured structure larger than a dot and
+slow illumination gradients. The peak must stand out absolutely (`min_contrast`, DN) and
+against the frame's own top-hat noise (`min_snr`, robust sigma). To measure it, the laser
+channel itself is used (its profile is the dot's, clipped or not) over a plane fitted to the
+window's rim: the centre is the centroid above half the rise, weighted by the height over
+that level. A frame without a dot, or one overexposed around the candidate, gives no keypoint
+rather than the best-looking pixel.
 """
 
 from __future__ import annotations
