@@ -7,12 +7,18 @@ beside the video wins (`trial.timestamps.csv` or `trial.avi.timestamps.csv`). Wi
 times come from the container (`CAP_PROP_POS_MSEC`) and, where the container has none, from
 frame index / fps; they start at t_ns = 0, since a file has no host clock of its own.
 A frame the CSV has no row for is not given an invented time: the source ends there.
+
+With `realtime = true` the file is replayed as a live camera: frames are handed out at their
+recorded pace from `open()` on and stamped on the host clock of the replay (due time, as a
+camera's arrival), the recorded time kept as `device_t_ns`. That is what `record` needs to
+treat a file like a camera (GO cues and trial ends run on the host clock).
 """
 
 from __future__ import annotations
 
 import csv
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +33,7 @@ log = logging.getLogger(__name__)
 OPTIONS = {
     "path": Option(str, help="video file, relative to the config file's folder"),
     "loop": Option(bool, False, "start again at the end (timestamps keep increasing)"),
+    "realtime": Option(bool, False, "replay at the recorded pace, stamped on the host clock"),
 }
 
 
@@ -64,6 +71,9 @@ class FileSource:
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         self.path = ctx.resolve(options["path"])
         self.loop = bool(options["loop"])
+        self.realtime = bool(options["realtime"])
+        self._pending: Frame | None = None
+        self._replay_origin: tuple[int, int] | None = None  # (host ns, file ns) at open
         if not self.path.is_file():
             raise PluginError(f"file: no such video file: {self.path}")
         self.csv_path = timestamps_csv_for(self.path)
@@ -92,6 +102,25 @@ class FileSource:
         self._reset_position()
 
     def read(self, timeout_s: float) -> Frame | None:
+        if not self.realtime:
+            return self._read_next()
+        if self._pending is None:
+            self._pending = self._read_next()
+            if self._replay_origin is None:
+                self._replay_origin = (time.monotonic_ns(), self._pending.t_ns)
+        host0, file0 = self._replay_origin
+        due_ns = host0 + self._pending.t_ns - file0
+        wait_s = (due_ns - time.monotonic_ns()) / 1e9
+        if wait_s > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            return None
+        if wait_s > 0:
+            time.sleep(wait_s)
+        frame, self._pending = self._pending, None
+        frame.device_t_ns, frame.t_ns = frame.t_ns, due_ns
+        return frame
+
+    def _read_next(self) -> Frame:
         if self._cap is None:
             raise PluginError("file: read() before open()")
         ok, image = self._cap.read()

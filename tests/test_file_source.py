@@ -96,3 +96,37 @@ def test_malformed_timestamps_csv_names_the_line(provider, tmp_path, video):
     (tmp_path / "trial.timestamps.csv").write_text("t,frame\n0,100\n")
     with pytest.raises(PluginError, match="header"):
         provider.create({"path": "trial.avi"}, ctx)
+
+
+def test_realtime_replay_paces_frames_on_the_host_clock(tmp_path):
+    import time
+
+    import cv2
+    import numpy as np
+
+    from edge_agent.plugins import default_host
+    from edge_agent.types import PluginContext, SourceEnded
+
+    path = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 50.0, (64, 48))
+    for i in range(10):
+        w.write(np.full((48, 64, 3), i * 20, np.uint8))
+    w.release()
+    (tmp_path / "clip.timestamps.csv").write_text(
+        "frame,t_ns\n" + "".join(f"{i},{7_000_000_000 + i * 20_000_000}\n" for i in range(10)))
+    src = default_host().get("source", "file").create(
+        {"path": str(path), "realtime": True}, PluginContext(config_dir=tmp_path, data_dir=tmp_path))
+    src.open()
+    t0 = time.monotonic_ns()
+    frames = []
+    while True:
+        try:
+            f = src.read(1.0)
+        except SourceEnded:
+            break
+        frames.append(f)
+        assert time.monotonic_ns() >= f.t_ns
+    elapsed_s = (time.monotonic_ns() - t0) / 1e9
+    assert len(frames) == 10 and 0.17 < elapsed_s < 0.5
+    assert [f.device_t_ns for f in frames] == [7_000_000_000 + i * 20_000_000 for i in range(10)]
+    assert all(b.t_ns - a.t_ns == 20_000_000 for a, b in zip(frames, frames[1:]))
