@@ -107,7 +107,8 @@ def test_tracking_session_rate_positions_and_timing(host):
 def test_missing_tools_out_of_volume_and_corrupt_replies(host):
     sink = Sink()
     with Aurora() as emu:
-        dev = make_aurora(host, emu.port, sink)
+        # A fast line leaves room in each frame, so only the corrupted replies can lose one.
+        dev = make_aurora(host, emu.port, sink, baudrate=921600)
         dev.start()
         try:
             emu.set_missing("0B")
@@ -128,7 +129,9 @@ def test_missing_tools_out_of_volume_and_corrupt_replies(host):
     frames = sorted({s.frame for s in sink.samples})
     # A frame whose reply was corrupted is skipped unless a later poll served it again.
     got = set(frames)
-    assert all(f in got or f in corrupted for f in range(frames[0], frames[-1] + 1))
+    lost = [f for f in range(frames[0], frames[-1] + 1) if f not in got]
+    assert dev.stats.get("missed_frames", 0) == len(lost)
+    assert set(lost) <= corrupted
     assert not sink.kinds("error")
 
 
