@@ -7,6 +7,7 @@ import json
 import math
 import os
 import re
+import time
 from pathlib import Path
 from typing import Any
 
@@ -405,3 +406,153 @@ def _table_pose(path: Path, size, detector, cal) -> list[list[float]]:
         return board_mod.table_pose(det, cal.K, cal.dist).tolist()
     except board_mod.BoardError as exc:
         fail_usage(str(exc))
+
+
+# -- laser sample collection --------------------------------------------------------------------
+
+
+@calibrate.command("laser-collect")
+@click.option("--config", "config_path", required=True,
+              type=click.Path(path_type=Path, dir_okay=False),
+              help="Config with the camera ([source]) and the tracker on the laser ([[tracker]]).")
+@click.option("--out", required=True, type=click.Path(path_type=Path, dir_okay=False),
+              help="Samples CSV (DESIGN §10).")
+@click.option("--orientations", default=3, show_default=True, type=click.IntRange(2),
+              help="Tool orientations per plane.")
+@click.option("--planes", default=1, show_default=True, type=click.IntRange(1),
+              help="Plane poses.")
+@click.option("--tracker-index", default=0, show_default=True, type=click.IntRange(0),
+              help="Which [[tracker]] table carries the laser's sensor.")
+@click.option("--sensor", default=None,
+              help="The laser's sensor (keypoint name or raw id; default: the first reporting).")
+@click.option("--non-interactive", is_flag=True,
+              help="Capture whenever the tool comes to rest at a new pose (scripted rigs).")
+@click.option("--rest-s", default=0.5, show_default=True, type=click.FloatRange(0.01),
+              help="The tool counts as at rest after this long within the tolerances.")
+@click.option("--rest-mm", default=0.5, show_default=True, type=click.FloatRange(0, min_open=True),
+              help="Position tolerance at rest (mm).")
+@click.option("--rest-deg", default=0.3, show_default=True, type=click.FloatRange(0, min_open=True),
+              help="Orientation tolerance at rest (degrees).")
+@click.option("--step-timeout-s", default=60.0, show_default=True, type=click.FloatRange(1),
+              help="Give up when a step takes longer.")
+def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
+                  tracker_index: int, sensor: str | None, non_interactive: bool, rest_s: float,
+                  rest_mm: float, rest_deg: float, step_timeout_s: float) -> None:
+    """Record laser-calibration samples (tool pose, spot pixel, plane), guiding the operator
+    through the protocol: per orientation a start pose and pure translations along three
+    directions, three positions each. Prompts go to stderr; press Enter to capture."""
+    import sys
+
+    from .calibration import collect as collect_mod
+    from .types import DeviceLost, PluginContext, SourceEnded
+
+    host = get_host()
+    raw, where = _read_toml(config_path)
+    src_provider, src_options = _plugin_table(host, "source", raw.get("source"), "source", where)
+    trackers = raw.get("tracker", [])
+    if not isinstance(trackers, list) or tracker_index >= len(trackers):
+        fail_usage(f"{where}: needs a [[tracker]] table number {tracker_index + 1} (the sensor "
+                   "on the laser pointer)")
+    trk_provider, trk_options = _plugin_table(host, "tracker", trackers[tracker_index],
+                                              f"tracker[{tracker_index}]", where)
+    det_table = raw.get("detector")
+    configured = host.providers["detector"].get(det_table.get("plugin")) \
+        if isinstance(det_table, dict) else None
+    if configured is not None and "laser_spot" in configured.provides:
+        det_provider, det_options = _plugin_table(host, "detector", det_table, "detector", where)
+    else:
+        try:
+            det_provider, det_options = host.get("detector", "laser-spot"), {}
+        except KeyError:
+            fail_usage("no detector providing 'laser_spot' is installed (laser-spot plugin)")
+
+    poses = collect_mod.PoseBuffer(sensor)
+    errors: list[str] = []
+    base = config_path.resolve().parent
+    ctx = PluginContext(config_dir=base, data_dir=base, emit_sample=poses.on_sample,
+                        emit_event=lambda e: errors.append(e.detail) if e.kind == "error" else None)
+
+    def say(msg: str) -> None:
+        click.echo(msg, err=True)
+
+    def wait_enter() -> bool:
+        return sys.stdin.readline() != ""
+
+    try:
+        source = src_provider.create(src_options, ctx)
+        detector = det_provider.create(det_options, ctx)
+        tracker = trk_provider.create(trk_options, ctx)
+    except Exception as exc:  # noqa: BLE001 - a plugin refusing its options is shown as is
+        fail_usage(f"{where}: {exc}")
+    writer = None
+    try:
+        source.open()
+        tracker.start()
+        deadline = time.monotonic() + 5.0
+        while poses.latest_t_ns() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if poses.latest_t_ns() is None:
+            seen = f" (sensors seen: {', '.join(sorted(poses.seen))})" if poses.seen else ""
+            fail_runtime(f"tracker {trk_provider.name}: no samples for the laser's sensor within "
+                         f"5 s{seen}" + (f"; {errors[-1]}" if errors else ""))
+        writer = collect_mod.SamplesWriter(out)
+        collector = collect_mod.Collector(
+            source, detector, poses, say=say, wait_enter=None if non_interactive else wait_enter,
+            rest_s=rest_s, tol_mm=rest_mm, tol_deg=rest_deg, step_timeout_s=step_timeout_s)
+        n = collector.run(collect_mod.protocol_steps(planes, orientations), writer)
+    except collect_mod.CollectError as exc:
+        kept = f"; {writer.n} samples kept in {out}" if writer else ""
+        fail_runtime(f"{exc}{kept}")
+    except (SourceEnded, DeviceLost) as exc:
+        kept = f"; {writer.n} samples kept in {out}" if writer else ""
+        fail_runtime(f"source {src_provider.name} ended: {exc or type(exc).__name__}{kept}")
+    finally:
+        if writer is not None:
+            writer.close()
+        tracker.close()
+        source.close()
+    size = collector.image_size
+    click.echo(f"{n} samples written to {out}")
+    if size:
+        click.echo(f"next: edge-agent calibrate laser {out} --image-size {size[0]}x{size[1]} "
+                   f"--out laser.json")
+
+
+def _read_toml(path: Path) -> tuple[dict[str, Any], str]:
+    import tomllib
+
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8")), str(path)
+    except OSError as exc:
+        fail_usage(f"{path}: cannot read config: {exc.strerror or exc}")
+    except tomllib.TOMLDecodeError as exc:
+        fail_usage(f"{path}: invalid TOML: {exc}")
+
+
+def _plugin_table(host, kind: str, table: Any, label: str, where: str):
+    """Validate one plugin table as the config loader does, without requiring the rest of a
+    recording config (no camera calibration exists yet when the laser is calibrated)."""
+    from . import config as config_mod
+
+    if not isinstance(table, dict):
+        fail_usage(f"{where}: needs a [{label}] table")
+    name = table.get("plugin")
+    names = ", ".join(host.names(kind)) or "none"
+    if not isinstance(name, str) or name not in host.providers[kind]:
+        fail_usage(f"{where}: [{label}] plugin: unknown {kind} {name!r} (available: {names})")
+    provider = host.get(kind, name)
+    options = {k: v for k, v in table.items() if k != "plugin"}
+    for key, value in options.items():
+        if key not in provider.options:
+            fail_usage(f"{where}: [{label}] unknown key {key!r} for {name!r} "
+                       f"(known: {', '.join(sorted(provider.options)) or 'none'})")
+        try:
+            config_mod.check_type(value, provider.options[key], f"{where}: [{label}] {key}")
+        except config_mod.ConfigError as exc:
+            fail_usage(str(exc))
+    missing = [k for k, o in provider.options.items() if o.required and k not in options]
+    if missing:
+        fail_usage(f"{where}: [{label}] {missing[0]}: required by {kind} {name!r}")
+    if provider.unavailable:
+        fail_usage(f"{where}: [{label}] {kind} {name!r} is unavailable: {provider.unavailable}")
+    return provider, options

@@ -168,3 +168,67 @@ def test_laser_simulate_prints_the_table(tmp_path):
     res = run("calibrate", "laser-simulate", "--trials", 1, "--noise", "1", "--planes", "2")
     assert res.exit_code == 0 and "refined: fu" in res.stdout
     assert "--planes" in _fail_line(run("calibrate", "laser-simulate", "--planes", "3"))
+
+
+@pytest.fixture
+def rig_host():
+    from edge_agent_plugins import laser_spot
+    from hil_mocks.laser_rig import LaserRig
+
+    rig = LaserRig(n_planes=1, orientations_per_plane=3, hold_s=0.12, hold_frames=8, move_s=0.04,
+                   seed=5)
+    host = PluginHost(strict=True)
+    host.add(laser_spot, name="laser-spot")
+    host.add(rig.plugin(), name="laser-rig", origin="hil_mocks")
+    cli_mod.set_host(host)
+    yield rig
+    cli_mod.set_host(None)
+
+
+def _rig_config(tmp_path):
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[source]\nplugin = "laser-rig-camera"\n\n[[tracker]]\n'
+                   'plugin = "laser-rig-em"\nsensor = "laser"\n\n[detector]\n'
+                   'plugin = "laser-spot"\nmax_radius_px = 8\n')
+    return cfg
+
+
+def test_laser_collect_records_the_protocol_from_a_simulated_rig(rig_host, tmp_path):
+    from hil_mocks.laser_rig import spot_error_px
+
+    out = tmp_path / "samples.csv"
+    res = run("calibrate", "laser-collect", "--config", _rig_config(tmp_path), "--out", out,
+              "--orientations", 3, "--planes", 1, "--non-interactive", "--rest-s", 0.08,
+              "--step-timeout-s", 5)
+    assert res.exit_code == 0, res.output
+    assert "translate without turning along direction 3 of 3, position 3 of 3" in res.stderr
+    samples = L.read_samples_csv(out)
+    assert len(samples) == 30 and list(np.bincount(samples.group)) == [10, 10, 10]
+    assert np.max(spot_error_px(rig_host, samples)) < 0.3
+    assert "--image-size 640x480" in res.stdout
+    cal = L.calibrate(samples, (640, 480), principal_point=sim.SEED_PRINCIPAL_POINT)
+    assert cal.refined[L.I_FU] == pytest.approx(550, rel=0.01)
+
+
+def test_laser_collect_interactive_keeps_samples_when_stopped(rig_host, tmp_path):
+    out = tmp_path / "samples.csv"
+    res = CliRunner().invoke(cli, ["calibrate", "laser-collect", "--config",
+                                   str(_rig_config(tmp_path)), "--out", str(out),
+                                   "--rest-s", "0.08", "--step-timeout-s", "5"], input="\n\n\n")
+    assert res.exit_code == 1, res.output
+    assert "press Enter" in res.stderr
+    assert "stopped by the operator after 3 samples; 3 samples kept" in res.stderr
+    assert len(L.read_samples_csv(out)) == 3
+
+
+def test_laser_collect_config_errors(rig_host, tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[source]\nplugin = "laser-rig-camera"\n\n[[tracker]]\nplugin = "nope"\n')
+    line = _fail_line(run("calibrate", "laser-collect", "--config", cfg, "--out",
+                          tmp_path / "s.csv"))
+    assert "unknown tracker 'nope'" in line and "laser-rig-em" in line
+    cfg.write_text('[source]\nplugin = "laser-rig-camera"\n\n[[tracker]]\n'
+                   'plugin = "laser-rig-em"\nsensor = 3\n')
+    line = _fail_line(run("calibrate", "laser-collect", "--config", cfg, "--out",
+                          tmp_path / "s.csv"))
+    assert "tracker[0]] sensor" in line

@@ -1008,19 +1008,24 @@ def infer_groups(R_BE: np.ndarray, plane: np.ndarray, tol_deg: float = 2.0) -> n
     return out
 
 
-def write_samples_csv(path: Any, samples: LaserSamples, plane_labels: list[int] | None = None) -> None:
-    """Write samples in the contract layout (quaternion and matrix both filled)."""
+def csv_row(sample_id: str, plane_label: int, group_label: int, R_BE: np.ndarray,
+            p_BE_mm: np.ndarray, uv_px: np.ndarray) -> list[str]:
+    """One samples-CSV row in CSV_COLUMNS order (quaternion and matrix both filled)."""
+    R = np.asarray(R_BE, dtype=float)
+    return [str(sample_id), str(plane_label), str(group_label),
+            *(f"{v:.6f}" for v in p_BE_mm), *(f"{v:.9f}" for v in matrix_to_quat(R)),
+            *(f"{v:.9f}" for v in R.ravel()), *(f"{v:.4f}" for v in uv_px)]
+
+
+def write_samples_csv(path: Any, samples: LaserSamples) -> None:
+    """Write samples in the contract layout, planes and groups numbered from 1."""
     import csv
     from pathlib import Path
 
-    labels = plane_labels or list(range(1, samples.n_planes + 1))
     with Path(path).open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(CSV_COLUMNS)
         for i in range(len(samples)):
-            R = samples.R_BE[i]
-            w.writerow([samples.sample_ids[i], labels[samples.plane[i]], int(samples.group[i]) + 1,
-                        *(f"{v:.6f}" for v in samples.p_BE_mm[i]),
-                        *(f"{v:.9f}" for v in matrix_to_quat(R)),
-                        *(f"{v:.9f}" for v in R.ravel()),
-                        *(f"{v:.4f}" for v in samples.uv_px[i])])
+            w.writerow(csv_row(samples.sample_ids[i], int(samples.plane[i]) + 1,
+                               int(samples.group[i]) + 1, samples.R_BE[i], samples.p_BE_mm[i],
+                               samples.uv_px[i]))

@@ -106,24 +106,31 @@ def generate_samples(truth: np.ndarray, n_planes: int, orientations_per_plane: i
     """Protocol samples (start + 3 directions × 3 positions per orientation) and the true
     noise-free pixels. Candidates are drawn in batches and the first whose ten spots all
     land inside the image (in front of camera and pointer) is kept."""
-    d_E = laser_direction(truth[15], truth[16])
-    o_E = np.array([0.0, truth[17], truth[18]])
-    planes = truth[I_PLANES:I_PLANES + 3 * n_planes].reshape(n_planes, 3)
     R_all, p_all, plane_all, group_all = [], [], [], []
-    for k in range(n_planes):
-        for _ in range(orientations_per_plane):
-            R, P = _draw_orientation(truth, planes[k], k, n_planes, d_E, o_E, rng, image_size,
-                                     design)
-            R_all.append(np.repeat(R[None], len(P), axis=0))
-            p_all.append(P)
-            plane_all += [k] * len(P)
-            group_all += [len(R_all) - 1] * len(P)
+    for k, R, P in protocol_poses(truth, n_planes, orientations_per_plane, rng, image_size,
+                                  design):
+        R_all.append(np.repeat(R[None], len(P), axis=0))
+        p_all.append(P)
+        plane_all += [k] * len(P)
+        group_all += [len(R_all) - 1] * len(P)
     R_BE = np.concatenate(R_all)
     p_BE = np.concatenate(p_all)
     plane = np.asarray(plane_all)
     uv_true, _, _ = project(truth, R_BE, p_BE, plane, n_planes)
     uv = uv_true + rng.normal(scale=noise_px, size=uv_true.shape) if noise_px > 0 else uv_true
     return LaserSamples(R_BE, p_BE, uv, plane, np.asarray(group_all)), uv_true
+
+
+def protocol_poses(truth: np.ndarray, n_planes: int, orientations_per_plane: int,
+                   rng: np.random.Generator, image_size: tuple[int, int] = IMAGE_SIZE,
+                   design: PoseDesign = PoseDesign()) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Per orientation, in protocol order: (plane index, R_BE, the 10 tool positions p_BE)."""
+    d_E = laser_direction(truth[15], truth[16])
+    o_E = np.array([0.0, truth[17], truth[18]])
+    planes = truth[I_PLANES:I_PLANES + 3 * n_planes].reshape(n_planes, 3)
+    return [(k, *_draw_orientation(truth, planes[k], k, n_planes, d_E, o_E, rng, image_size,
+                                   design))
+            for k in range(n_planes) for _ in range(orientations_per_plane)]
 
 
 def _draw_orientation(truth: np.ndarray, a: np.ndarray, k: int, n_planes: int, d_E: np.ndarray,
