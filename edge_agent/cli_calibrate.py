@@ -354,7 +354,8 @@ def _is_new_view(det, views, size) -> bool:
 
 
 def _open_source(source_name: str | None, config_path: Path | None):
-    from . import config as config_mod
+    """The live source, with its options from the config's [source] table when that names
+    it (only that table is read: a camera is calibrated before a recording config is whole)."""
     from .plugins import PluginUnavailable
     from .types import PluginContext, PluginError
 
@@ -362,13 +363,12 @@ def _open_source(source_name: str | None, config_path: Path | None):
     options: dict[str, Any] = {}
     base = Path.cwd()
     if config_path is not None:
-        try:
-            cfg = config_mod.load(config_path, host)
-        except config_mod.ConfigError as exc:
-            fail_usage(str(exc))
-        base = cfg.base_dir
-        if source_name is None or source_name == cfg.source.plugin:
-            source_name, options = cfg.source.plugin, dict(cfg.source.options)
+        raw, where = _read_toml(config_path)
+        base = config_path.resolve().parent
+        table = raw.get("source")
+        if source_name is None or (isinstance(table, dict) and table.get("plugin") == source_name):
+            provider, options = _plugin_table(host, "source", table, "source", where)
+            source_name = provider.name
     try:
         provider = host.get("source", source_name)
     except KeyError as exc:

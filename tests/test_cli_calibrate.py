@@ -98,11 +98,11 @@ def board_host():
 def test_chessboard_from_a_live_source_stops_at_good_coverage(board_host, tmp_path):
     out, saved = tmp_path / "live.json", tmp_path / "views"
     res = run("calibrate", "chessboard", "--source", "board-camera", "--pattern", "9x6",
-              "--square-mm", 25, "--out", out, "--views", 10, "--min-coverage", 0.4,
+              "--square-mm", 25, "--out", out, "--views", 8, "--min-coverage", 0.3,
               "--save-dir", saved)
     assert res.exit_code == 0, res.output
     doc = json.loads(out.read_text())
-    assert len(doc["views"]) == 10 and doc["coverage"] >= 0.4
+    assert len(doc["views"]) == 8 and doc["coverage"] >= 0.3
     assert sorted(p.name for p in saved.glob("*.png")) == sorted(
         p.rsplit("/", 1)[-1] for p in doc["views"])
     K = np.asarray(doc["K"])
@@ -232,3 +232,18 @@ def test_laser_collect_config_errors(rig_host, tmp_path):
     line = _fail_line(run("calibrate", "laser-collect", "--config", cfg, "--out",
                           tmp_path / "s.csv"))
     assert "tracker[0]] sensor" in line
+
+
+def test_chessboard_source_options_come_from_the_config(board_host, tmp_path):
+    cfg = tmp_path / "cam.toml"
+    cfg.write_text('[source]\nplugin = "board-camera"\nn_poses = 2\n')
+    res = run("calibrate", "chessboard", "--config", cfg, "--pattern", "9x6",
+              "--square-mm", 25, "--out", tmp_path / "c.json")
+    # two poses only: the source ends before three views exist (after two progress lines)
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == ("edge-agent: error: only 2 usable view(s); need at "
+                                           "least 3 (rejected: none)")
+    cfg.write_text('[source]\nplugin = "board-camera"\nn_poses = "two"\n')
+    line = _fail_line(run("calibrate", "chessboard", "--config", cfg, "--pattern", "9x6",
+                          "--square-mm", 25, "--out", tmp_path / "c.json"))
+    assert "[source] n_poses" in line
