@@ -12,6 +12,7 @@ truth and the camera with the EM reference, on the one host clock.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -37,38 +38,59 @@ TRUTH_METRICS = ("reaction_time_s", "movement_time_s", "peak_speed_mm_s", "peak_
 
 def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
              detector: str = "color-markers") -> dict[str, Any]:
+    from hil_mocks import photo_clip
     from hil_mocks.aurora import Aurora
     from hil_mocks.synthetic_scene import Scenario
     from hil_mocks.trigger_box import TriggerBox
 
     workdir = Path(workdir).resolve()
     workdir.mkdir(parents=True, exist_ok=True)
-    scenario = Scenario(n_trials=trials, period_s=DEMO_PERIOD_S, first_go_s=DEMO_FIRST_GO_S, seed=0)
-    calibration = workdir / "synthetic-camera.json"
-    calibration.write_text(json.dumps(scenario.camera_calibration(*DEMO_SIZE), indent=2))
+    if detector not in host.providers["detector"]:
+        raise config_mod.ConfigError(f"demo: unknown detector {detector!r} "
+                                     f"(available: {', '.join(host.names('detector'))})")
+    provides = host.get("detector", detector).provides
+    if "markers" not in provides and "landmarks21" not in provides:
+        raise config_mod.ConfigError(
+            f"demo: detector {detector!r} gives neither markers nor hand landmarks")
     db = workdir / "edge-agent.db"
     start_ns = time.monotonic_ns() + int(1.0e9)
-    raw = {
+    scenario = Scenario(n_trials=trials, period_s=DEMO_PERIOD_S, first_go_s=DEMO_FIRST_GO_S, seed=0)
+    go_ns = [start_ns + int(round(g * 1e9)) for g in scenario.go_times_s]
+    calibration = workdir / "demo-camera.json"
+    raw: dict[str, Any] = {
         "store": {"path": str(db)},
-        "source": {"plugin": "synthetic", "fps": DEMO_FPS, "width": DEMO_SIZE[0],
-                   "height": DEMO_SIZE[1], "trials": trials, "period_s": DEMO_PERIOD_S,
-                   "first_go_s": DEMO_FIRST_GO_S, "seed": 0, "start_ns": start_ns},
         "detector": {"plugin": detector},
-        "estimator": {"plugin": "marker-depth", "calibration": str(calibration)},
         "session": {"subject": "DEMO", "trials": trials, "trial_duration_s": 6.0,
                     "pre_roll_s": 1.0},
     }
-    go_ns = [start_ns + int(round(g * 1e9)) for g in scenario.go_times_s]
     box = TriggerBox(go_schedule_ns=go_ns, drift_ppm=35.0, jitter_us=50.0, ttl_interval_s=1.0)
-    aurora = Aurora(tools=tuple(EM_SENSORS), rate_hz=40.0, drift_ppm=-20.0)
-    aurora.pose_fn = _em_pose(scenario, aurora, start_ns)
     raw["trigger"] = [{"plugin": "serial-trigger", "port": box.port}]
-    raw["tracker"] = [{"plugin": "ndi-aurora", "port": aurora.port, "sensors": EM_SENSORS}]
+    aurora = None
+    if "markers" in provides:
+        calibration.write_text(json.dumps(scenario.camera_calibration(*DEMO_SIZE), indent=2))
+        raw["source"] = {"plugin": "synthetic", "fps": DEMO_FPS, "width": DEMO_SIZE[0],
+                         "height": DEMO_SIZE[1], "trials": trials, "period_s": DEMO_PERIOD_S,
+                         "first_go_s": DEMO_FIRST_GO_S, "seed": 0, "start_ns": start_ns}
+        raw["estimator"] = {"plugin": "marker-depth", "calibration": str(calibration)}
+        aurora = Aurora(tools=tuple(EM_SENSORS), rate_hz=40.0, drift_ppm=-20.0)
+        aurora.pose_fn = _em_pose(scenario, aurora, start_ns)
+        raw["tracker"] = [{"plugin": "ndi-aurora", "port": aurora.port, "sensors": EM_SENSORS}]
+    else:
+        clip = photo_clip.build_clip(workdir / "hand-clip.avi", period_s=DEMO_PERIOD_S,
+                                     first_go_s=DEMO_FIRST_GO_S, fps=DEMO_FPS, size=DEMO_SIZE)
+        calibration.write_text(json.dumps(photo_clip.camera_calibration(*DEMO_SIZE), indent=2))
+        raw["source"] = {"plugin": "file", "path": str(clip), "loop": True, "realtime": True,
+                         "start_ns": start_ns}
+        estimator = "hand-pnp" if "world_landmarks" in provides else "finger-pnp"
+        raw["estimator"] = {"plugin": estimator, "calibration": str(calibration)}
     cfg = config_mod.parse(raw, host, base_dir=workdir)
-    with box, aurora:
+    with box, (aurora or contextlib.nullcontext()):
         recorder = Recorder(cfg, host, workdir=workdir)
         results = recorder.run()
-    truth = [{k: scenario.truth_metrics(i).get(k) for k in TRUTH_METRICS} for i in range(trials)]
+    if "markers" not in provides:
+        scenario = None  # a moved photo has no metric ground truth
+    truth = [{k: scenario.truth_metrics(i).get(k) for k in TRUTH_METRICS} if scenario else {}
+             for i in range(trials)]
     report_dir = workdir / "report"
     report_dir.mkdir(exist_ok=True)
     with Store(db) as store:

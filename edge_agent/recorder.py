@@ -28,7 +28,7 @@ from .plugins import PluginHost, Provider
 from .store import Writer
 from .store import store as st
 from .types import (CLINICAL_POINTS, ClockPair, DeviceLost, Event, Frame, PluginContext,
-                    SessionInfo, SourceEnded, TrackerSample, TrialInfo, canonical_name)
+                    PluginError, SessionInfo, SourceEnded, TrackerSample, TrialInfo, canonical_name)
 from .video import VideoSink
 
 log = logging.getLogger(__name__)
@@ -157,17 +157,15 @@ class Recorder:
             logger=logging.getLogger("edge_agent.plugin"))
 
     def _open_devices(self, ctx: PluginContext) -> None:
-        for choice in self.config.triggers:
-            dev = self.host.get("trigger", choice.plugin).create(choice.options, ctx)
-            dev.start()
-            self._triggers.append(dev)
-        for choice in self.config.trackers:
-            dev = self.host.get("tracker", choice.plugin).create(choice.options, ctx)
-            dev.start()
-            self._trackers.append(dev)
+        for kind, choices, opened in (("trigger", self.config.triggers, self._triggers),
+                                      ("tracker", self.config.trackers, self._trackers)):
+            for choice in choices:
+                dev = self.host.get(kind, choice.plugin).create(choice.options, ctx)
+                _start_or_fail(f"{kind} {choice.plugin!r}", dev.start)
+                opened.append(dev)
 
     def _start_capture(self) -> None:
-        self.source.open()
+        _start_or_fail(f"source {self.config.source.plugin!r}", self.source.open)
         if hasattr(self.source, "info"):
             info = self.source.info()
             self.writer.run(lambda db: db.execute(
@@ -264,14 +262,17 @@ class Recorder:
             self._on_event(Event("go", t, source="schedule"))
 
     def _give_cue(self) -> None:
+        """A trigger box that can give the cue does (and reports its own `cue` and `go`
+        events); without one the host's GO starts the trial directly."""
         senders = [t for t in self._triggers if hasattr(t, "send_go")]
-        now = time.monotonic_ns()
-        if senders:
-            for dev in senders:
+        for dev in senders:
+            try:
                 dev.send_go()
-            self._on_event(Event("cue", now, source="host", detail="GO sent to trigger box"))
-        else:
-            self._on_event(Event("go", now, source="host", detail="GO from the host"))
+                return
+            except Exception as exc:  # noqa: BLE001 - a box that is unplugged: try the next
+                self._warn_once(f"cue:{exc}", f"cannot give the cue: {exc}")
+        self._on_event(Event("go", time.monotonic_ns(), source="host",
+                             detail="GO from the host" + (" (trigger box unavailable)" if senders else "")))
 
     def _trial_due(self, now: int) -> bool:
         assert self.trial is not None
@@ -468,6 +469,14 @@ class Recorder:
 
 class RecorderError(Exception):
     """Recording cannot go on (e.g. the database cannot be written); committed data is safe."""
+
+
+def _start_or_fail(what: str, start: Callable[[], None]) -> None:
+    """A device that cannot start is a runtime failure (exit 1), not a config error."""
+    try:
+        start()
+    except (PluginError, OSError, DeviceLost) as exc:
+        raise RecorderError(f"{what} cannot start: {exc}") from None
 
 
 def trial_metrics(t_ns: list[int], points: dict[str, list[list[float]]], go_t_ns: int,

@@ -103,3 +103,18 @@ def test_console_script_bad_config_exit_2(tmp_path):
     assert res.returncode == 2
     assert "unknown source 'nope' (available:" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_record_with_a_missing_serial_port_is_exit_1(tmp_path):
+    (tmp_path / "cam.json").write_text(json.dumps({"image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
+                                                    "dist": [0, 0, 0, 0, 0]}))
+    cfg = tmp_path / "agent.toml"
+    cfg.write_text('[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
+                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
+                   '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n')
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(cfg)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1, res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith("edge-agent: error: trigger 'serial-trigger' cannot start") and "/dev/ttyNOPE0" in last
+    assert "Traceback" not in res.stderr

@@ -48,3 +48,25 @@ def test_demo_writes_report_and_videos(demo_run):
     # two (benchmarks/bench_pipeline.py measures the drops on an idle machine).
     frames = sum(t["n_frames"] for t in session["trials"])
     assert sum(t["n_dropped"] for t in session["trials"]) <= 0.005 * frames
+
+
+def test_demo_runs_with_the_learned_detector_on_the_photo_clip(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "demo", "--workdir", str(tmp_path),
+                          "--trials", "1", "--detector", "onnx-hands", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    (trial,) = json.loads(res.stdout)["trials"]
+    assert trial["status"] == "complete" and trial["n_frames"] > 400
+    m = trial["metrics"]
+    # the photo moves 0.35 s after GO; onset needs 50 mm/s, a fraction of the way into it
+    assert 0.35 < m["reaction_time_s"] < 0.6
+    assert m["peak_speed_mm_s"] > 100 and 40 < m["peak_aperture_mm"] < 150
+    con = sqlite3.connect(tmp_path / "edge-agent.db")
+    names = {r[0] for r in con.execute("select distinct name from keypoints")}
+    assert {"wrist", "thumb_tip", "index_tip", "pinky_tip"} <= names
+
+
+def test_demo_rejects_an_unknown_detector(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "demo", "--workdir", str(tmp_path),
+                          "--detector", "nope"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "unknown detector 'nope' (available:" in res.stderr
