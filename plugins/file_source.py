@@ -34,6 +34,7 @@ OPTIONS = {
     "path": Option(str, help="video file, relative to the config file's folder"),
     "loop": Option(bool, False, "start again at the end (timestamps keep increasing)"),
     "realtime": Option(bool, False, "replay at the recorded pace, stamped on the host clock"),
+    "start_ns": Option(int, 0, "realtime: host monotonic ns of the first frame (0: first read)"),
 }
 
 
@@ -73,7 +74,8 @@ class FileSource:
         self.loop = bool(options["loop"])
         self.realtime = bool(options["realtime"])
         self._pending: Frame | None = None
-        self._replay_origin: tuple[int, int] | None = None  # (host ns, file ns) at open
+        self._replay_origin: tuple[int, int] | None = None  # (host ns, file ns) of frame 0
+        self._start_ns = int(options["start_ns"])
         if not self.path.is_file():
             raise PluginError(f"file: no such video file: {self.path}")
         self.csv_path = timestamps_csv_for(self.path)
@@ -107,7 +109,7 @@ class FileSource:
         if self._pending is None:
             self._pending = self._read_next()
             if self._replay_origin is None:
-                self._replay_origin = (time.monotonic_ns(), self._pending.t_ns)
+                self._replay_origin = (self._start_ns or time.monotonic_ns(), self._pending.t_ns)
         host0, file0 = self._replay_origin
         due_ns = host0 + self._pending.t_ns - file0
         wait_s = (due_ns - time.monotonic_ns()) / 1e9
