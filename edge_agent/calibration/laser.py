@@ -395,7 +395,7 @@ def closed_form(samples: LaserSamples, image_size: tuple[int, int],
     if np.linalg.svd(rows_a, compute_uv=False)[-1] < 1e-6 * max(1.0, np.abs(rows_a).max()):
         raise LaserCalibrationError("the tool orientations are too similar to locate the laser "
                                     "origin; rotate the tool more between orientation groups")
-    oy, oz = np.linalg.lstsq(rows_a, np.concatenate(rhs), rcond=None)[0]
+    oy, oz = _robust_lstsq(rows_a, np.concatenate(rhs))
     o_E = np.array([0.0, oy, oz])
 
     # Triangulate spots, fit each plane, intersect every sample's own beam with its plane.
@@ -514,20 +514,52 @@ def _group_maps(samples: LaserSamples) -> list[_GroupMap]:
     return out
 
 
-def _fit_plane(pts: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
-    """Weighted total-least-squares plane (unit normal, offset) through triangulated spots,
-    refitted once without the points far off the first fit (a triangulation between nearly
-    parallel beams or of an extrapolated pixel can be far off; exact data has none)."""
-    w = weight / weight.max()
-    for _ in range(2):
-        c = (w[:, None] * pts).sum(axis=0) / w.sum()
-        n = np.linalg.svd(np.sqrt(w)[:, None] * (pts - c), full_matrices=False)[2][-1]
-        r = np.abs((pts - c) @ n)
-        scale = 1.4826 * np.median(r[w > 0]) if np.any(w > 0) else 0.0
-        w = np.where(r <= 3 * scale + 1e-9 * (1 + np.abs(pts).max()), w, 0.0)
-        if np.count_nonzero(w) < 3:
+def _robust_lstsq(A: np.ndarray, b: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """Least squares reweighted with Cauchy weights (scale from the median residual): a few
+    equations through a badly extrapolated homography must not drag the solution. Exact data
+    has zero residuals and keeps the plain solution."""
+    x = np.linalg.lstsq(A, b, rcond=None)[0]
+    for _ in range(iterations):
+        r = A @ x - b
+        scale = 1.4826 * float(np.median(np.abs(r)))
+        if scale <= 1e-12 * (1 + float(np.abs(b).max())):
             break
-    return n, float(n @ c)
+        w = 1.0 / np.sqrt(1 + (r / (2.385 * scale)) ** 2)
+        x = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
+    return x
+
+
+def _fit_plane(pts: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, float]:
+    """Plane (unit normal, offset) through triangulated spots, robustly: least median of
+    squares over random point triples, then Cauchy-reweighted total least squares.
+
+    A whole orientation group can triangulate badly (another group's homography inverted near
+    its noisy horizon), so a plain fit can tilt the plane completely; exact data has no such
+    points and comes out exact.
+    """
+    rng = np.random.default_rng(0)  # deterministic: the same samples give the same result
+    tri = rng.integers(0, len(pts), size=(300, 3))
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    normals = _cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-9 * (1 + np.abs(pts).max()) ** 2
+    if not np.any(ok):
+        raise LaserCalibrationError("the spots of a plane lie on one line; use translations "
+                                    "along three different directions")
+    normals = normals[ok] / length[ok, None]
+    offsets = np.sum(normals * a[ok], axis=1)
+    med = np.median(np.abs(pts @ normals.T - offsets), axis=0)
+    n, dist = normals[np.argmin(med)], float(offsets[np.argmin(med)])
+    for _ in range(8):
+        r = pts @ n - dist
+        scale = 1.4826 * float(np.median(np.abs(r)))
+        if scale <= 1e-12 * (1 + np.abs(pts).max()):
+            break
+        w = weight / (1 + (r / (2.385 * scale)) ** 2)
+        centre = (w[:, None] * pts).sum(axis=0) / w.sum()
+        n = np.linalg.svd(np.sqrt(w)[:, None] * (pts - centre), full_matrices=False)[2][-1]
+        dist = float(n @ centre)
+    return n, dist
 
 
 def _interpolation_weight(uv: np.ndarray, spots: np.ndarray) -> np.ndarray:

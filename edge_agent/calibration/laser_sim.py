@@ -268,5 +268,6 @@ def format_table(stats: list[TrialStats]) -> str:
             f"{s.n_planes:>6} {s.noise_px:>8.2f} | {c.get('fu', math.nan):>15.3f} "
             f"{c.get('rot', math.nan):>7.3f} {c.get('trans', math.nan):>7.3f} | "
             f"{r.get('fu', math.nan):>11.3f} {r.get('rot', math.nan):>7.3f} "
-            f"{r.get('trans', math.nan):>7.3f} | {ratio:>7.2f} {s.failures:>4}")
+            f"{r.get('trans', math.nan):>7.3f} | "
+            + (f"{ratio:>7.2f}" if math.isfinite(ratio) else f"{'-':>7}") + f" {s.failures:>4}")
     return "\n".join(lines)
