@@ -116,7 +116,7 @@ def pipeline_fps(host, frames, scenario, workdir: Path) -> tuple[float, int]:
 
 def realtime_drops(host, scenario_seconds: float, workdir: Path) -> dict:
     scenario = Scenario(n_trials=1, period_s=max(8.0, scenario_seconds + 1.0), first_go_s=0.5)
-    start_ns = time.monotonic_ns() + int(0.5e9)
+    start_ns = time.monotonic_ns() + int(2.0e9)  # the camera starts once the agent is up
     source = {"plugin": "synthetic", "fps": 60, "width": WIDTH, "height": HEIGHT, "trials": 1,
               "period_s": scenario.period_s, "first_go_s": 0.5, "start_ns": start_ns}
     cfg = _config(host, workdir, source, scenario, duration_s=scenario_seconds)
