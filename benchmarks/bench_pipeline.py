@@ -31,7 +31,7 @@ import numpy as np
 
 from edge_agent import config as config_mod
 from edge_agent.hookspecs import hookimpl
-from edge_agent.plugins import Option, default_host
+from edge_agent.plugins import default_host
 from edge_agent.recorder import Recorder
 from edge_agent.types import Frame, SourceEnded
 from hil_mocks.synthetic_scene import Scenario

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from pathlib import Path
 from typing import Any, NoReturn
 
 import click
@@ -113,7 +112,3 @@ def main(argv: list[str] | None = None) -> None:
     except ConfigError as exc:  # raised outside a command's own handling
         click.echo(f"edge-agent: error: {exc}", err=True)
         sys.exit(2)
-
-
-def path_arg(value: str) -> Path:
-    return Path(value).expanduser()

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -250,7 +250,3 @@ def _reverse_alias(name: str) -> str:
 def canonical_name(name: str) -> str:
     """Map a detector's point name to the clinical name where one exists."""
     return ALIASES.get(name, name)
-
-
-def names(points: Iterable[str]) -> set[str]:
-    return {canonical_name(p) for p in points}

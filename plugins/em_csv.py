@@ -43,7 +43,6 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from edge_agent.hookspecs import hookimpl

@@ -2,7 +2,6 @@
 meta-tests fail otherwise, as datasette's do)."""
 
 import inspect
-import sys
 import time
 import types
 

@@ -31,7 +31,6 @@ def test_abstract_socket_names_and_no_systemd():
 
 
 def test_record_reports_ready_and_watchdog(tmp_path, host):
-    import fakeplugins  # noqa: F401
     from edge_agent import config as config_mod
     from edge_agent.recorder import Recorder
 
