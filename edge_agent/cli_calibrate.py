@@ -444,7 +444,7 @@ def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
     import sys
 
     from .calibration import collect as collect_mod
-    from .types import DeviceLost, PluginContext, SourceEnded
+    from .types import DeviceLost, PluginContext, PluginError, SourceEnded
 
     host = get_host()
     raw, where = _read_toml(config_path)
@@ -506,6 +506,9 @@ def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
     except (SourceEnded, DeviceLost) as exc:
         kept = f"; {writer.n} samples kept in {out}" if writer else ""
         fail_runtime(f"source {src_provider.name} ended: {exc or type(exc).__name__}{kept}")
+    except (PluginError, OSError) as exc:
+        kept = f"; {writer.n} samples kept in {out}" if writer else ""
+        fail_runtime(f"{exc}{kept}")
     finally:
         if writer is not None:
             writer.close()

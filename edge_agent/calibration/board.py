@@ -220,8 +220,12 @@ def _calibrate(views: list[View], image_size: tuple[int, int]):
     obj = [v.detection.object_points for v in views]
     img = [v.detection.image_points for v in views]
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-12)
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, image_size, None, None,
-                                                     criteria=crit)
+    try:
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, image_size, None, None,
+                                                         criteria=crit)
+    except cv2.error as exc:
+        raise BoardError(f"calibrateCamera failed on {len(views)} views: "
+                         f"{str(exc).strip().splitlines()[-1]}") from None
     for v, r, t in zip(views, rvecs, tvecs):
         proj, _ = cv2.projectPoints(v.detection.object_points, r, t, K, dist)
         err = proj.reshape(-1, 2) - v.detection.image_points

@@ -241,19 +241,6 @@ def _unflatten(f: np.ndarray, n_planes: int) -> dict[str, Any]:
     }
 
 
-def vector_from_params(p: dict[str, Any]) -> np.ndarray:
-    """Inverse of params_dict (for a stored result used as a start or as truth)."""
-    x = np.zeros(n_params(len(p["planes_a_mm"])))
-    x[0:5] = [p["fu"], p["fv"], p["alpha_c"], p["u0"], p["v0"]]
-    x[5:9] = p["dist"]
-    x[9:12] = np.radians(p["cam_euler_deg"])
-    x[12:15] = p["cam_t_mm"]
-    x[I_LTH], x[I_LPH] = np.radians(p["laser_angles_deg"])
-    x[I_OY], x[I_OZ] = p["laser_o_mm"][1], p["laser_o_mm"][2]
-    x[I_PLANES:] = np.ravel(p["planes_a_mm"])
-    return x
-
-
 def make_vector(*, fu: float, fv: float, alpha_c: float, u0: float, v0: float,
                 dist: np.ndarray | list[float], cam_euler_rad: np.ndarray | list[float],
                 cam_t_mm: np.ndarray | list[float], laser_theta_rad: float,
@@ -321,10 +308,6 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def _fit_group_map(samples: LaserSamples, idx: np.ndarray, plane: int) -> _GroupMap:
