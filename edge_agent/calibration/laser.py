@@ -835,7 +835,7 @@ def calibrate(samples: LaserSamples, image_size: tuple[int, int], *,
     fix_pp = n_planes == 1 or principal_point is not None
     pp = principal_point or ((w - 1) / 2.0, (h - 1) / 2.0)
     x_cf = closed_form(samples, image_size, principal_point=pp)
-    x_start = x_cf if initial is None else np.asarray(initial, dtype=float).copy()
+    x_start = x_cf.copy() if initial is None else np.asarray(initial, dtype=float).copy()
     if fix_pp:
         x_start[I_U0], x_start[I_V0], x_start[I_AC] = pp[0], pp[1], 0.0
     free = free_mask(n_planes, fix_principal_point=fix_pp, distortion=distortion)
