@@ -165,7 +165,7 @@ def spot_points(x: np.ndarray, R_BE: np.ndarray, p_BE: np.ndarray, plane: np.nda
                 n_planes: int) -> tuple[np.ndarray, np.ndarray]:
     """Spot positions in B (..., N, 3) and their distance along the beam (lambda, (..., N))
     for parameter vectors x of shape (..., n)."""
-    o_E = np.stack([0.0 * x[..., I_OY], x[..., I_OY], x[..., I_OZ]], axis=-1)
+    o_E = np.stack([np.zeros_like(x[..., I_OY]), x[..., I_OY], x[..., I_OZ]], axis=-1)
     d_E = laser_direction(x[..., I_LTH], x[..., I_LPH])
     q = np.einsum("nij,...j->...ni", R_BE, o_E) + p_BE
     d = np.einsum("nij,...j->...ni", R_BE, d_E)
@@ -219,7 +219,7 @@ def _derived(x: np.ndarray, n_planes: int) -> np.ndarray:
     R_BC = rot_zyx(x[..., 9], x[..., 10], x[..., 11])
     d_E = laser_direction(x[..., I_LTH], x[..., I_LPH])
     deg = 180.0 / math.pi
-    o_E = np.stack([0.0 * x[..., I_OY], x[..., I_OY], x[..., I_OZ]], axis=-1)
+    o_E = np.stack([np.zeros_like(x[..., I_OY]), x[..., I_OY], x[..., I_OZ]], axis=-1)
     return np.concatenate([
         x[..., 0:9], R_BC.reshape(x.shape[:-1] + (9,)), x[..., 9:12] * deg, x[..., 12:15], d_E,
         o_E, x[..., I_LTH:I_LPH + 1] * deg, x[..., I_PLANES:I_PLANES + 3 * n_planes],
