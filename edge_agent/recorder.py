@@ -52,6 +52,7 @@ class TrialRecord:
     points: dict[str, list[list[float]]] = field(
         default_factory=lambda: {name: [] for name in CLINICAL_POINTS})
     last_seq: int | None = None
+    health_at_start: dict[str, Any] = field(default_factory=dict)
 
     def contains(self, t_ns: int) -> bool:
         return self.info.start_t_ns <= t_ns <= self.end_t_ns
@@ -349,7 +350,8 @@ class Recorder:
             kinematics=self.config.kinematics.as_dict(), video_path=rel(video_path),
             timestamps_path=rel(ts_path)))
         fps = float(getattr(self.source, "fps", 0) or 30.0)
-        self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps))
+        self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps),
+                                 health_at_start=self._source_health() or {})
         self._hook("trial_started", trial=info)
         self.writer.run(lambda db: db.execute(
             "update events set trial_id = ? where session_id = ? and trial_id is null and "
@@ -402,12 +404,11 @@ class Recorder:
         if status == "complete":
             metrics = trial_metrics(trial.t_ns, trial.points, trial.info.go_t_ns,
                                     self.config.kinematics)
-        health = None
-        if hasattr(self.source, "health"):
-            try:
-                health = _asdict(self.source.health())
-            except Exception as exc:  # noqa: BLE001
-                health = {"error": str(exc)}
+        health = self._source_health()
+        if health and "n_dropped" in health and "n_dropped" in trial.health_at_start:
+            # what the source itself lost while this trial was recorded (its counters run
+            # for the whole session)
+            health["n_dropped_during_trial"] = health["n_dropped"] - trial.health_at_start["n_dropped"]
         self.writer.run(lambda db: st.finish_trial(
             db, trial_id=trial.info.id, status=status, end_t_ns=trial.end_t_ns,
             n_frames=trial.n_frames, n_dropped=trial.n_dropped, metrics=metrics,
@@ -421,6 +422,15 @@ class Recorder:
         self._hook("trial_finished", trial=trial.info, metrics=metrics)
 
     # -- teardown ----------------------------------------------------------------------------
+
+    def _source_health(self) -> dict[str, Any] | None:
+        """The source's own health (cumulative since it opened), when it reports one."""
+        if not hasattr(self.source, "health"):
+            return None
+        try:
+            return _asdict(self.source.health())
+        except Exception as exc:  # noqa: BLE001 - health is a report, not a reason to stop
+            return {"error": str(exc)}
 
     def _shutdown(self) -> None:
         self.stop_requested.set()

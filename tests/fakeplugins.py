@@ -11,7 +11,7 @@ import numpy as np
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import (Event, Frame, Keypoint2D, Keypoints2D, Point3D, Points3D,
-                              SourceEnded, TrackerSample)
+                              SourceEnded, SourceHealth, TrackerSample)
 
 
 def min_jerk(t, t0, duration, distance):
@@ -81,6 +81,10 @@ class ScriptedSource:
 
     def close(self):
         pass
+
+    def health(self):
+        return SourceHealth(fps=self.fps, n_frames=self.k - len([d for d in self.drop if d < self.k]),
+                            n_dropped=len([d for d in self.drop if d < self.k]), last_frame_age_s=0.0)
 
 
 class TruthDetector:

@@ -1,3 +1,4 @@
+import json
 import sqlite3
 import threading
 import time
@@ -75,6 +76,9 @@ def test_two_trials_complete_with_metrics_frames_events_and_samples(tmp_path, ho
         csv_lines = (cfg.store_path.parent / trials[0]["timestamps_path"]).read_text().splitlines()
         assert video.stat().st_size > 0
         assert csv_lines[0] == "frame,t_ns" and len(csv_lines) == 1 + results[0].n_frames
+        health = [json.loads(t["source_health_json"]) for t in trials]
+        assert [h["n_dropped_during_trial"] for h in health] == [2, 0]
+        assert health[1]["n_dropped"] == 2  # the source's own count is for the session
         plugins = {(p["kind"], p["name"]) for p in store.session_plugins(rec.session.id)}
         assert ("source", "scripted") in plugins and ("tracker", "scripted-em") in plugins
 
