@@ -522,14 +522,12 @@ def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
 
 
 def _read_toml(path: Path) -> tuple[dict[str, Any], str]:
-    import tomllib
+    from . import config as config_mod
 
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8")), str(path)
-    except OSError as exc:
-        fail_usage(f"{path}: cannot read config: {exc.strerror or exc}")
-    except tomllib.TOMLDecodeError as exc:
-        fail_usage(f"{path}: invalid TOML: {exc}")
+        return config_mod.read_toml(path), str(path)
+    except config_mod.ConfigError as exc:
+        fail_usage(str(exc))
 
 
 def _plugin_table(host, kind: str, table: Any, label: str, where: str):
@@ -539,23 +537,11 @@ def _plugin_table(host, kind: str, table: Any, label: str, where: str):
 
     if not isinstance(table, dict):
         fail_usage(f"{where}: needs a [{label}] table")
-    name = table.get("plugin")
-    names = ", ".join(host.names(kind)) or "none"
-    if not isinstance(name, str) or name not in host.providers[kind]:
-        fail_usage(f"{where}: [{label}] plugin: unknown {kind} {name!r} (available: {names})")
-    provider = host.get(kind, name)
-    options = {k: v for k, v in table.items() if k != "plugin"}
-    for key, value in options.items():
-        if key not in provider.options:
-            fail_usage(f"{where}: [{label}] unknown key {key!r} for {name!r} "
-                       f"(known: {', '.join(sorted(provider.options)) or 'none'})")
-        try:
-            config_mod.check_type(value, provider.options[key], f"{where}: [{label}] {key}")
-        except config_mod.ConfigError as exc:
-            fail_usage(str(exc))
-    missing = [k for k, o in provider.options.items() if o.required and k not in options]
-    if missing:
-        fail_usage(f"{where}: [{label}] {missing[0]}: required by {kind} {name!r}")
+    try:
+        choice = config_mod.plugin_table(table, kind, label, host, where)
+    except config_mod.ConfigError as exc:
+        fail_usage(str(exc))
+    provider = host.get(kind, choice.plugin)
     if provider.unavailable:
-        fail_usage(f"{where}: [{label}] {kind} {name!r} is unavailable: {provider.unavailable}")
-    return provider, options
+        fail_usage(f"{where}: [{label}] {kind} {choice.plugin!r} is unavailable: {provider.unavailable}")
+    return provider, choice.options

@@ -69,15 +69,18 @@ _DEFAULT_PLUGINS = {"source": "synthetic", "detector": "color-markers", "estimat
 
 def load(path: Path, host: PluginHost) -> Config:
     """Read and validate a config file."""
+    return parse(read_toml(path), host, path=path, base_dir=path.resolve().parent)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
-    return parse(raw, host, path=path, base_dir=path.resolve().parent)
 
 
 def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
@@ -97,9 +100,9 @@ def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
 
     choices = {kind: _plugin(raw, kind, host, where) for kind in ("source", "detector", "estimator")}
     _check_pair(host, choices["detector"].plugin, choices["estimator"].plugin, where)
-    triggers = [_plugin_entry(t, "trigger", f"trigger[{i}]", host, where)
+    triggers = [plugin_table(t, "trigger", f"trigger[{i}]", host, where)
                 for i, t in enumerate(_array(raw, "trigger", where))]
-    trackers = [_plugin_entry(t, "tracker", f"tracker[{i}]", host, where)
+    trackers = [plugin_table(t, "tracker", f"tracker[{i}]", host, where)
                 for i, t in enumerate(_array(raw, "tracker", where))]
 
     kin_raw = _table(raw, "kinematics", where)
@@ -151,10 +154,12 @@ def _plugin(raw: dict, kind: str, host: PluginHost, where: str) -> PluginChoice:
     table = _table(raw, kind, where)
     if "plugin" not in table:
         table = {"plugin": _DEFAULT_PLUGINS[kind], **table}
-    return _plugin_entry(table, kind, kind, host, where)
+    return plugin_table(table, kind, kind, host, where)
 
 
-def _plugin_entry(table: Any, kind: str, label: str, host: PluginHost, where: str) -> PluginChoice:
+def plugin_table(table: Any, kind: str, label: str, host: PluginHost, where: str) -> PluginChoice:
+    """Validate one plugin table on its own (tools such as calibration need only a few
+    tables of a config, before a recording config could be complete)."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: [{label}] must be a table")
     name = table.get("plugin")
@@ -227,4 +232,4 @@ def _dataclass_options(cls: type) -> dict[str, Option]:
 
 
 __all__ = ["Config", "ConfigError", "PluginChoice", "SessionSettings", "load", "parse", "check_pair",
-           "KINDS"]
+           "check_type", "plugin_table", "read_toml", "KINDS"]
