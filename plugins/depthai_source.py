@@ -22,7 +22,6 @@ import logging
 import os
 import threading
 import time
-from collections import deque
 from datetime import timedelta
 from typing import Any, Callable, Protocol
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
+from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import (ClockPair, DeviceLost, Frame, PluginContext, PluginError,
                               SourceHealth)
 
@@ -174,8 +174,7 @@ class DepthAISource:
         self.n_frames = 0
         self.n_dropped = 0
         self.n_opens = 0
-        self._last_rx_ns: int | None = None
-        self._recent_t_ns: deque[int] = deque(maxlen=61)
+        self._arrivals = ArrivalMeter()
         self._info: dict[str, Any] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -187,7 +186,7 @@ class DepthAISource:
         self._pipe = pipe
         self._clock_offset_ns = self._measure_clock_offset(pipe)
         self._last_seq = None
-        self._recent_t_ns.clear()
+        self._arrivals.restart()
         self._K, self._K_source = None, ""
         self.n_opens += 1
         self._info = {
@@ -294,8 +293,7 @@ class DepthAISource:
         if self._K is None:
             self._K = self._intrinsics(pipe, colour, image.shape[1], image.shape[0])
         self.n_frames += 1
-        self._last_rx_ns = arrival_ns
-        self._recent_t_ns.append(t_ns)
+        self._arrivals.arrived(t_ns, arrival_ns)
         self.ctx.emit_clock_pair(ClockPair(clock=f"depthai:{pipe.device_id}",
                                            device_t=float(device_t_ns), host_t_ns=arrival_ns))
         return Frame(image=image, t_ns=t_ns, seq=seq, device_t_ns=device_t_ns, depth_mm=depth,
@@ -322,13 +320,7 @@ class DepthAISource:
 
     def health(self) -> SourceHealth:
         """Cumulative since the source was created; per trial, the recorder counts seq gaps."""
-        recent = list(self._recent_t_ns)
-        fps = 0.0
-        if len(recent) >= 2 and recent[-1] > recent[0]:
-            fps = (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])
-        age = None if self._last_rx_ns is None else (time.monotonic_ns() - self._last_rx_ns) / 1e9
-        return SourceHealth(fps=fps, n_frames=self.n_frames, n_dropped=self.n_dropped,
-                            last_frame_age_s=age)
+        return self._arrivals.health(self.n_frames, self.n_dropped)
 
     def info(self) -> dict[str, Any]:
         return {**self._info, "intrinsics_from": self._K_source or None,

@@ -29,6 +29,7 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
+from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import (ClockPair, DeviceLost, Frame, PluginContext, PluginError,
                               SourceEnded, SourceHealth)
 
@@ -348,8 +349,7 @@ class V4L2Source:
         self.n_dropped_device = 0
         self.n_dropped_host = 0
         self.n_bad_buffer_stamps = 0
-        self._last_rx_ns: int | None = None
-        self._recent_t_ns: collections.deque[int] = collections.deque(maxlen=61)
+        self._arrivals = ArrivalMeter()
         self._info: dict[str, Any] = {}
         self._buffer_clock = "unknown"
 
@@ -370,7 +370,7 @@ class V4L2Source:
         self._period_ns = 1e9 / (negotiated.fps if negotiated.fps > 0 else cfg.fps)
         self._prev_host_ns: int | None = None
         self._prev_buf_ns: int | None = None
-        self._recent_t_ns.clear()
+        self._arrivals.restart()
         self._end = None
         self._queue.clear()
         self._info = {
@@ -484,8 +484,7 @@ class V4L2Source:
                 self.n_dropped_host += 1
             self._queue.append(frame)
             self.n_frames += 1
-            self._last_rx_ns = time.monotonic_ns()
-            self._recent_t_ns.append(frame.device_t_ns or frame.t_ns)
+            self._arrivals.arrived(frame.device_t_ns or frame.t_ns)
             self._cond.notify_all()
 
     # -- reader side ---------------------------------------------------------------------------
@@ -521,13 +520,7 @@ class V4L2Source:
 
     def health(self) -> SourceHealth:
         """Cumulative since the source was created; per trial, the recorder counts seq gaps."""
-        recent = list(self._recent_t_ns)
-        fps = 0.0
-        if len(recent) >= 2 and recent[-1] > recent[0]:
-            fps = (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])
-        age = None if self._last_rx_ns is None else (time.monotonic_ns() - self._last_rx_ns) / 1e9
-        return SourceHealth(fps=fps, n_frames=self.n_frames, n_dropped=self.n_dropped,
-                            last_frame_age_s=age)
+        return self._arrivals.health(self.n_frames, self.n_dropped)
 
     def info(self) -> dict[str, Any]:
         return {**self._info, "buffer_clock": self._buffer_clock,

@@ -1,0 +1,33 @@
+"""The live part of a source's `health()`: frame rate over recent stamps and the age of the
+last arrival, computed one way for every source so `doctor` and the per-trial records compare
+like with like."""
+
+from __future__ import annotations
+
+import collections
+import time
+
+from .types import SourceHealth
+
+
+class ArrivalMeter:
+    def __init__(self, window: int = 61) -> None:
+        self._recent_t_ns: collections.deque[int] = collections.deque(maxlen=window)
+        self._last_rx_ns: int | None = None
+
+    def arrived(self, t_ns: int, rx_ns: int | None = None) -> None:
+        """A frame stamped `t_ns` arrived at host time `rx_ns` (now when omitted)."""
+        self._recent_t_ns.append(t_ns)
+        self._last_rx_ns = time.monotonic_ns() if rx_ns is None else rx_ns
+
+    def restart(self) -> None:
+        """After a reopen the old stamps say nothing about the new stream's rate."""
+        self._recent_t_ns.clear()
+
+    def health(self, n_frames: int, n_dropped: int) -> SourceHealth:
+        recent = self._recent_t_ns
+        fps = 0.0
+        if len(recent) >= 2 and recent[-1] > recent[0]:
+            fps = (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])
+        age = None if self._last_rx_ns is None else (time.monotonic_ns() - self._last_rx_ns) / 1e9
+        return SourceHealth(fps=fps, n_frames=n_frames, n_dropped=n_dropped, last_frame_age_s=age)
