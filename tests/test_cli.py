@@ -118,3 +118,19 @@ def test_record_with_a_missing_serial_port_is_exit_1(tmp_path):
     last = res.stderr.strip().splitlines()[-1]
     assert last.startswith("edge-agent: error: trigger 'serial-trigger' cannot start") and "/dev/ttyNOPE0" in last
     assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("source", ['plugin = "v4l2"\ndevice = "/dev/video77"', 'plugin = "depthai"'])
+def test_record_without_a_camera_is_exit_1_within_15_s(tmp_path, source):
+    if "depthai" in source:
+        pytest.importorskip("depthai")
+    (tmp_path / "cam.json").write_text(json.dumps({"image_size": [640, 480], "K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]],
+                                                    "dist": [0, 0, 0, 0, 0]}))
+    cfg = tmp_path / "agent.toml"
+    cfg.write_text(f'[source]\n{source}\n[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n')
+    t0 = time.monotonic()
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(cfg)],
+                         capture_output=True, text=True, timeout=60)
+    assert time.monotonic() - t0 < 15
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("edge-agent: error: source ")
