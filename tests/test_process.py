@@ -1,0 +1,83 @@
+"""`edge-agent process`: a recorded video back into the trajectory and keypoint CSVs."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edge_agent.avi import MjpegAviWriter
+from hil_mocks.synthetic_scene import Scenario
+
+T0_NS = 5_000_000_000_000
+
+
+@pytest.fixture(scope="module")
+def marker_video(tmp_path_factory):
+    """A second of the synthetic reach as the recorder writes it: AVI plus frame,t_ns CSV."""
+    tmp = tmp_path_factory.mktemp("process")
+    scene = Scenario(n_trials=1, first_go_s=0.5)
+    onset = scene.trials[0].go_s + scene.trials[0].reaction_s
+    times = onset - 0.2 + np.arange(72) / 60.0
+    video = MjpegAviWriter(tmp / "trial.avi", 60.0, 640, 480)
+    with open(tmp / "trial.timestamps.csv", "w") as f:
+        f.write("frame,t_ns\n")
+        for i, t in enumerate(times):
+            video.write(scene.render(t, 640, 480))
+            f.write(f"{i},{T0_NS + int(round(t * 1e9))}\n")
+    video.close()
+    (tmp / "cam.json").write_text(json.dumps(scene.camera_calibration(640, 480)))
+    return tmp, scene, times
+
+
+def run_process(*args):
+    return subprocess.run([sys.executable, "-m", "edge_agent", "process", *map(str, args)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_markers_to_trajectory_and_keypoints(marker_video):
+    tmp, scene, times = marker_video
+    res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator", "marker-depth",
+                      "--calibration", tmp / "cam.json", "--out", tmp / "traj.csv",
+                      "--keypoints-out", tmp / "kp.csv")
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader(open(tmp / "traj.csv")))
+    assert list(rows[0]) == ["frame", "t_s"] + [f"{p}_{a}_mm" for p in ("thumb_tip", "index_tip", "wrist")
+                                                for a in "xyz"] + ["aperture_mm", "wrist_speed_mm_s"]
+    assert len(rows) == len(times)
+    # host times come from the timestamps CSV, not the container
+    assert float(rows[10]["t_s"]) == pytest.approx((T0_NS + times[10] * 1e9) / 1e9, abs=1e-6)
+    truth = scene.truth_points_mm(times[36])
+    assert float(rows[36]["wrist_x_mm"]) == pytest.approx(truth["wrist"][0], abs=3.0)
+    true_ap = np.linalg.norm(np.asarray(truth["thumb_tip"]) - truth["index_tip"])
+    assert float(rows[36]["aperture_mm"]) == pytest.approx(true_ap, abs=3.0)
+    assert float(rows[36]["wrist_speed_mm_s"]) > 100
+    kp = list(csv.DictReader(open(tmp / "kp.csv")))
+    assert list(kp[0]) == ["frame", "t_s", "name", "u_px", "v_px", "confidence"]
+    assert {r["name"] for r in kp} == {"thumb_tip", "index_tip", "wrist", "dorsum_1", "dorsum_2"}
+    assert len(kp) == 5 * len(times)
+
+
+def test_any_detector_writes_keypoints(tmp_path):
+    from hil_mocks import photo_clip
+
+    clip = photo_clip.build_clip(tmp_path / "clip.avi", period_s=1.0, first_go_s=0.1)
+    (tmp_path / "cam.json").write_text(json.dumps(photo_clip.camera_calibration(640, 480)))
+    res = run_process(clip, "--detector", "onnx-hands", "--estimator", "hand-pnp",
+                      "--calibration", tmp_path / "cam.json", "--out", tmp_path / "t.csv",
+                      "--keypoints-out", tmp_path / "k.csv")
+    assert res.returncode == 0, res.stderr
+    kp = list(csv.DictReader(open(tmp_path / "k.csv")))
+    assert len({r["name"] for r in kp}) == 21 and len({r["frame"] for r in kp}) >= 57
+    rows = list(csv.DictReader(open(tmp_path / "t.csv")))
+    assert sum(1 for r in rows if r["wrist_z_mm"]) > 50
+
+
+def test_incompatible_pair_is_exit_2(marker_video):
+    tmp, _, _ = marker_video
+    res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator", "hand-pnp",
+                      "--out", tmp / "x.csv")
+    assert res.returncode == 2
+    assert "estimator 'hand-pnp' needs" in res.stderr and "'color-markers'" in res.stderr
