@@ -73,14 +73,12 @@ class Recorder:
 
     def __init__(self, config: Config, host: PluginHost, *, workdir: Path | None = None,
                  go_schedule_ns: list[int] | None = None,
-                 source_factory: Callable[[PluginContext], Any] | None = None,
                  on_ready: Callable[[], None] | None = None,
                  on_tick: Callable[[], None] | None = None) -> None:
         self.config = config
         self.host = host
         self.workdir = workdir or config.store_path.parent
         self.go_schedule_ns = sorted(go_schedule_ns or [])
-        self._source_factory = source_factory
         self._on_ready = on_ready or (lambda: None)
         self._on_tick = on_tick or (lambda: None)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -114,21 +112,20 @@ class Recorder:
     def run(self) -> list[TrialResult]:
         cfg = self.config
         self.writer = Writer(cfg.store_path)
-        self.writer.run(st.mark_unfinished_incomplete)
-        ctx = self._context()
-        providers = self._providers()
-        self.source = (self._source_factory(ctx) if self._source_factory
-                       else providers[0][1].create(cfg.source.options, ctx))
-        self.detector = self.host.get("detector", cfg.detector.plugin).create(cfg.detector.options, ctx)
-        self.estimator = self.host.get("estimator", cfg.estimator.plugin).create(cfg.estimator.options, ctx)
-        plugins = [{"name": p.name, "kind": p.kind, "version": p.version, "origin": p.origin}
-                   for _, p in providers]
-        self.session: SessionInfo = self.writer.run(lambda db: st.create_session(
-            db, subject=cfg.session.subject, config=cfg.snapshot(), plugins=plugins,
-            workdir=self.workdir))
-        self.video_dir = self.workdir / "videos" / f"session-{self.session.id}"
-        self.video_dir.mkdir(parents=True, exist_ok=True)
         try:
+            self.writer.run(st.mark_unfinished_incomplete)
+            ctx = self._context()
+            providers = self._providers()
+            self.source = providers[0][1].create(cfg.source.options, ctx)
+            self.detector = providers[1][1].create(cfg.detector.options, ctx)
+            self.estimator = providers[2][1].create(cfg.estimator.options, ctx)
+            plugins = [{"name": p.name, "kind": p.kind, "version": p.version, "origin": p.origin}
+                       for _, p in providers]
+            self.session: SessionInfo = self.writer.run(lambda db: st.create_session(
+                db, subject=cfg.session.subject, config=cfg.snapshot(), plugins=plugins,
+                workdir=self.workdir))
+            self.video_dir = self.workdir / "videos" / f"session-{self.session.id}"
+            self.video_dir.mkdir(parents=True, exist_ok=True)
             self._open_devices(ctx)
             self._hook("session_started", session=self.session, config=cfg.snapshot())
             self._start_capture()
@@ -443,12 +440,12 @@ class Recorder:
                 dev.close()
             except Exception as exc:  # noqa: BLE001
                 log.warning("closing %s failed: %s", type(dev).__name__, exc)
-        for part in (getattr(self, "source", None),):
-            if part is not None:
-                try:
-                    part.close()
-                except Exception as exc:  # noqa: BLE001
-                    log.warning("closing the source failed: %s", exc)
+        source = getattr(self, "source", None)
+        if source is not None:
+            try:
+                source.close()
+            except Exception as exc:  # noqa: BLE001
+                log.warning("closing the source failed: %s", exc)
         if hasattr(self, "session"):
             # Samples and pairs still in the inbox belong to the session: keep them.
             while True:
