@@ -185,25 +185,9 @@ def _check_keys(table: dict, schema: dict[str, Option], label: str, where: str,
             owner = f" for {plugin!r}" if plugin else ""
             raise ConfigError(f"{where}: [{label}] unknown key {key!r}{owner} "
                               f"(known: {', '.join(sorted(schema)) or 'none'})")
-        check_type(value, schema[key], f"{where}: [{label}] {key}")
-
-
-def check_type(value: Any, option: Option, label: str) -> None:
-    types = option.type if isinstance(option.type, tuple) else (option.type,)
-    if value is None and not option.required and option.default is None:
-        return
-    ok = any(_is(value, t) for t in types)
-    if not ok:
-        names = " or ".join(t.__name__ for t in types)
-        raise ConfigError(f"{label}: expected {names}, got {type(value).__name__} {value!r}")
-
-
-def _is(value: Any, t: type) -> bool:
-    if t is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if t is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, t)
+        problem = schema[key].problem(key, value)
+        if problem:
+            raise ConfigError(f"{where}: [{label}] {problem}")
 
 
 def _table(raw: dict, name: str, where: str) -> dict:
@@ -232,4 +216,4 @@ def _dataclass_options(cls: type) -> dict[str, Option]:
 
 
 __all__ = ["Config", "ConfigError", "PluginChoice", "SessionSettings", "load", "parse", "check_pair",
-           "check_type", "plugin_table", "read_toml", "KINDS"]
+           "plugin_table", "read_toml", "KINDS"]

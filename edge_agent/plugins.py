@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable, Protocol
 import pluggy
 
 from . import hookspecs
-from .types import PluginContext
+from .types import PluginContext, PluginError
 
 log = logging.getLogger(__name__)
 
@@ -30,15 +30,41 @@ _MISSING = object()
 
 @dataclass(frozen=True)
 class Option:
-    """One plugin option as it may appear in the config table of that plugin."""
+    """One plugin option as it may appear in the config table of that plugin.
+
+    `choices` lists the allowed values of an enumerated option; the config and
+    `Provider.create` both check type and choices, so a plugin need not repeat them.
+    """
 
     type: type | tuple[type, ...]
     default: Any = _MISSING
     help: str = ""
+    choices: tuple[Any, ...] | None = None
 
     @property
     def required(self) -> bool:
         return self.default is _MISSING
+
+    def problem(self, name: str, value: Any) -> str | None:
+        """What is wrong with `value` for this option (None when it is fine)."""
+        if value is None and not self.required and self.default is None:
+            return None
+        types = self.type if isinstance(self.type, tuple) else (self.type,)
+        if not any(_is(value, t) for t in types):
+            names = " or ".join(t.__name__ for t in types)
+            return f"{name}: expected {names}, got {type(value).__name__} {value!r}"
+        if self.choices is not None and value not in self.choices:
+            return (f"{name} must be one of {', '.join(map(str, self.choices))}, "
+                    f"not {value!r}")
+        return None
+
+
+def _is(value: Any, t: type) -> bool:
+    if t is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if t is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, t)
 
 
 @dataclass
@@ -67,6 +93,11 @@ class Provider:
     def create(self, options: dict[str, Any], ctx: PluginContext) -> Any:
         if self.unavailable:
             raise PluginUnavailable(f"{self.kind} {self.name!r} is unavailable: {self.unavailable}")
+        for key, value in options.items():
+            option = self.options.get(key)
+            problem = option.problem(key, value) if option else None
+            if problem:
+                raise PluginError(f"{self.name}: {problem}")
         return self.factory({**self.defaults(), **options}, ctx)
 
 

@@ -45,7 +45,7 @@ OPTIONS = {
     "width": Option(int, 1280, "colour width (px)"),
     "height": Option(int, 720, "colour height (px)"),
     "fps": Option(float, 60.0, "colour frame rate"),
-    "socket": Option(str, "CAM_A", "colour camera board socket"),
+    "socket": Option(str, "CAM_A", "colour camera board socket", choices=SOCKETS),
     "depth": Option(bool, False, "also stream stereo depth aligned to colour (Frame.depth_mm)"),
     "mono_width": Option(int, 640, "mono camera width for stereo (px)"),
     "mono_height": Option(int, 400, "mono camera height for stereo (px)"),
@@ -53,7 +53,7 @@ OPTIONS = {
     "search_timeout_s": Option(float, 3.0, "how long to look for a device (DEPTHAI_SEARCH_TIMEOUT)"),
     "open_timeout_s": Option(float, 20.0, "hard limit on connecting and booting the device"),
     "emulate": Option(str, "", "run on an emulated OAK instead: 'fake' (pure Python) or "
-                               "'replay' (real depthai, host only)"),
+                               "'replay' (real depthai, host only)", choices=EMULATIONS),
 }
 
 
@@ -333,10 +333,6 @@ def _validate(options: dict[str, Any]) -> None:
             raise PluginError(f"depthai: {key} must be positive, not {options[key]}")
     if options["fps"] <= 0:
         raise PluginError(f"depthai: fps must be positive, not {options['fps']}")
-    if options["socket"] not in SOCKETS:
-        raise PluginError(f"depthai: socket must be one of {', '.join(SOCKETS)}")
-    if options["emulate"] not in EMULATIONS:
-        raise PluginError("depthai: emulate must be '', 'fake' or 'replay'")
     if options["search_timeout_s"] <= 0 or options["open_timeout_s"] <= 0:
         raise PluginError("depthai: search_timeout_s and open_timeout_s must be positive")
 

@@ -100,7 +100,8 @@ OPTIONS = {
     "hand_scale": Option(float, 1.0, f"subject's hand length / {HAND_LENGTH_MM:.0f} mm "
                                      "(wrist crease to middle fingertip)"),
     "hand": Option(str, "any", "the hand being tested: right, left, or any (both are tried; "
-                               "a flat palm seen from afar can fit either, see docs)"),
+                               "a flat palm seen from afar can fit either, see docs)",
+                   choices=("any", "right", "left")),
     "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
     "tolerance_px": Option(float, 4.0, "palm RMS reprojection error at which quality halves"),
     "max_rms_px": Option(float, 15.0, "give no points when the palm fit is worse than this"),
@@ -125,8 +126,6 @@ class FingerPnP:
         scale = options["hand_scale"]
         right = {n: np.array(p) * scale for n, p in PALM_MM.items()}
         left = {n: p * np.array([-1.0, 1.0, 1.0]) for n, p in right.items()}
-        if options["hand"] not in ("any", "right", "left"):
-            raise PluginError(f"{NAME}: hand must be right, left or any, not {options['hand']!r}")
         self.palms = {"any": (right, left), "right": (right,), "left": (left,)}[options["hand"]]
 
     def estimate(self, keypoints: Keypoints2D, frame: Frame) -> Points3D:

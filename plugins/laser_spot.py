@@ -31,7 +31,7 @@ _CHANNELS = {"red": 2, "green": 1}  # BGR index of the laser colour
 _SATURATED = 250  # DN
 
 OPTIONS = {
-    "color": Option(str, "red", "laser colour: red or green"),
+    "color": Option(str, "red", "laser colour: red or green", choices=tuple(_CHANNELS)),
     "max_radius_px": Option(int, 10, "largest dot radius expected (px); sets the top-hat size"),
     "min_contrast": Option(float, 40.0, "least colour excess of the dot over its surroundings (DN)"),
     "min_snr": Option(float, 8.0, "least peak over the frame's robust top-hat noise (sigmas)"),
@@ -40,11 +40,7 @@ OPTIONS = {
 
 class LaserSpotDetector:
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
-        color = options["color"]
-        if color not in _CHANNELS:
-            raise PluginError(f"laser-spot: color must be one of {', '.join(_CHANNELS)}, "
-                              f"not {color!r}")
-        self.channel = _CHANNELS[color]
+        self.channel = _CHANNELS[options["color"]]
         self.max_radius = int(options["max_radius_px"])
         if self.max_radius < 1:
             raise PluginError("laser-spot: max_radius_px must be at least 1")

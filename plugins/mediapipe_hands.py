@@ -37,12 +37,13 @@ HANDS = ("any", "left", "right")
 _MEDIAPIPE_LABEL = {"left": "Right", "right": "Left"}
 
 OPTIONS = {
-    "model": Option(str, "lite", "palm and landmark models: lite (fast, as onnx-hands) or full"),
+    "model": Option(str, "lite", "palm and landmark models: lite (fast, as onnx-hands) or full",
+                    choices=tuple(MODELS)),
     "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; "
                                    "false runs palm detection on every frame"),
     "max_hands": Option(int, 2, "hands MediaPipe looks for; the detector reports one"),
     "hand": Option(str, "any", "which hand to report: any (the largest), left or right "
-                               "(the subject's, camera image not mirrored)"),
+                               "(the subject's, camera image not mirrored)", choices=HANDS),
     "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
     "min_tracking_confidence": Option(float, 0.5, "hand presence threshold in tracking mode"),
 }
@@ -75,12 +76,6 @@ class MediaPipeHands:
     """One `mp.solutions.hands.Hands` graph; reports one hand per frame."""
 
     def __init__(self, options: dict[str, Any], ctx: Any = None) -> None:
-        if options["model"] not in MODELS:
-            raise PluginError(f"mediapipe-hands: model must be one of {', '.join(MODELS)}, "
-                              f"not {options['model']!r}")
-        if options["hand"] not in HANDS:
-            raise PluginError(f"mediapipe-hands: hand must be one of {', '.join(HANDS)}, "
-                              f"not {options['hand']!r}")
         if options["max_hands"] < 1:
             raise PluginError("mediapipe-hands: max_hands must be at least 1")
         for key in ("min_detection_confidence", "min_tracking_confidence"):

@@ -44,7 +44,8 @@ _SIDE_OF_LEFT_SCORE = ("left", "right")  # (score < 0.5, score ≥ 0.5)
 _SAME_HAND_IOU = 0.5
 
 OPTIONS = {
-    "model": Option(str, "lite", "palm and landmark models: lite (fast) or full"),
+    "model": Option(str, "lite", "palm and landmark models: lite (fast) or full",
+                    choices=MODELS),
     "max_hands": Option(int, 1, "hands tracked at once; the one reported is chosen by `hand`"),
     "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; false "
                                    "runs palm detection on every frame"),
@@ -53,7 +54,7 @@ OPTIONS = {
                                                   "is dropped and palm detection runs again"),
     "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session"),
     "hand": Option(str, "any", "which hand to report: any (the largest), left or right (the "
-                               "subject's, camera image not mirrored)"),
+                               "subject's, camera image not mirrored)", choices=HANDS),
 }
 
 
@@ -236,12 +237,6 @@ def pick_hand(hands: list[Hand], which: str) -> Hand | None:
 
 
 def _check(options: dict[str, Any]) -> None:
-    if options["model"] not in MODELS:
-        raise PluginError(f"onnx-hands: model must be one of {', '.join(MODELS)}, "
-                          f"not {options['model']!r}")
-    if options["hand"] not in HANDS:
-        raise PluginError(f"onnx-hands: hand must be one of {', '.join(HANDS)}, "
-                          f"not {options['hand']!r}")
     if options["max_hands"] < 1:
         raise PluginError("onnx-hands: max_hands must be at least 1")
     if options["intra_op_threads"] < 1:

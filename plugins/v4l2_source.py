@@ -58,7 +58,7 @@ OPTIONS = {
                                  "and counted"),
     "open_timeout_s": Option(float, 10.0, "give up opening the device after this long"),
     "emulate": Option(str, "", "'fake': an emulated webcam streaming at the configured size "
-                               "and rate instead of a device"),
+                               "and rate instead of a device", choices=("", "fake")),
 }
 
 
@@ -555,8 +555,6 @@ def _validate(options: dict[str, Any]) -> None:
                           f"{options['fourcc']!r}")
     if options["queue_size"] < 1 or options["open_timeout_s"] <= 0:
         raise PluginError("v4l2: queue_size and open_timeout_s must be positive")
-    if options["emulate"] not in ("", "fake"):
-        raise PluginError("v4l2: emulate must be '' or 'fake'")
 
 
 def _factory(options: dict[str, Any], ctx: PluginContext) -> V4L2Source:

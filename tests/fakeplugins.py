@@ -155,7 +155,8 @@ def register_sources(register):
 
 @hookimpl
 def register_detectors(register):
-    register("truth", lambda o, c: TruthDetector(), provides={"markers", "landmarks21"})
+    register("truth", lambda o, c: TruthDetector(), provides={"markers", "landmarks21"},
+             options={"mode": Option(str, "exact", choices=("exact", "rough"))})
 
 
 @hookimpl

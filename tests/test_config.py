@@ -57,6 +57,12 @@ def test_wrong_option_type(tmp_path, host):
         config_mod.load(write(tmp_path, BASE.replace("fps = 50", 'fps = "fast"')), host)
 
 
+def test_an_enumerated_option_lists_its_choices(tmp_path, host):
+    text = BASE.replace('[detector]\nplugin = "truth"', '[detector]\nplugin = "truth"\nmode = "fast"')
+    with pytest.raises(ConfigError, match=r"\[detector\] mode must be one of exact, rough, not 'fast'"):
+        config_mod.load(write(tmp_path, text), host)
+
+
 def test_bool_is_not_an_int(tmp_path, host):
     with pytest.raises(ConfigError, match="trials: expected int, got bool"):
         config_mod.load(write(tmp_path, BASE.replace("trials = 5", "trials = true")), host)

@@ -216,12 +216,17 @@ def test_read_before_open_is_an_error():
 
 
 @pytest.mark.parametrize("bad, message", [
-    ({"fps": 0}, "fps must be positive"), ({"socket": "CAM_Z"}, "socket must be one of"),
-    ({"emulate": "sim"}, "emulate must be"), ({"width": 0}, "width must be positive"),
+    ({"fps": 0}, "fps must be positive"), 
+    ({"width": 0}, "width must be positive"),
 ])
 def test_bad_options_are_plugin_errors(bad, message):
     with pytest.raises(PluginError, match=message):
         ds._factory(_opts(**bad), PluginContext(config_dir=Path("."), data_dir=Path(".")))
+
+
+def test_socket_and_emulation_are_enumerated_options():
+    assert "socket must be one of CAM_A" in ds.OPTIONS["socket"].problem("socket", "CAM_Z")
+    assert "emulate must be one of" in ds.OPTIONS["emulate"].problem("emulate", "sim")
 
 
 def test_registered_unavailable_without_depthai(monkeypatch):

@@ -11,6 +11,7 @@ import pytest
 from edge_agent import hookspecs
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option, PluginHost, StrictPluginError
+from edge_agent.types import PluginError
 
 HOOKS = [name for name, fn in inspect.getmembers(hookspecs, inspect.isfunction)
          if hasattr(fn, "edge_agent_spec")]
@@ -57,6 +58,17 @@ def test_register_hooks_offer_providers_with_origin(kind):
     p = host.get(kind, f"my-{kind}")
     assert (p.origin, p.version, p.plugin) == ("tests-dist", "9.9", "testplug")
     assert p.create({}, None).options == {"x": 3}
+
+
+def test_option_types_and_choices_are_checked_on_create():
+    host = _host_with(register_sources=lambda register: register(
+        "cam", _Thing, options={"mode": Option(str, "a", choices=("a", "b")), "n": Option(int, 1)}))
+    p = host.get("source", "cam")
+    assert p.create({"mode": "b"}, None).options == {"mode": "b", "n": 1}
+    with pytest.raises(PluginError, match="cam: mode must be one of a, b, not 'c'"):
+        p.create({"mode": "c"}, None)
+    with pytest.raises(PluginError, match="cam: n: expected int, got str"):
+        p.create({"n": "2"}, None)
 
 
 def test_hook_register_sources():

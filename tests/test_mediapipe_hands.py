@@ -78,12 +78,15 @@ def test_picks_the_asked_hand_mediapipe_labels_mirrored():
     assert mph.pick_hand([big_left_label], "left") is None
 
 
-@pytest.mark.parametrize("bad, message", [({"model": "huge"}, "model must be one of lite, full"),
-                                          ({"hand": "both"}, "hand must be one of"),
-                                          ({"max_hands": 0}, "max_hands must be at least 1")])
+@pytest.mark.parametrize("bad, message", [({"max_hands": 0}, "max_hands must be at least 1")])
 def test_bad_options_are_plugin_errors(provider, bad, message):
     with pytest.raises(PluginError, match=message):
         mph.MediaPipeHands({**provider.defaults(), **bad}, None)
+
+
+def test_model_and_hand_are_enumerated_options(provider):
+    assert "model must be one of lite, full" in provider.options["model"].problem("model", "huge")
+    assert "hand must be one of any, left, right" in provider.options["hand"].problem("hand", "both")
 
 
 def _frame(name):

@@ -149,8 +149,6 @@ def test_models_from_another_converter_version_are_unavailable(monkeypatch, tmp_
 
 
 @pytest.mark.parametrize("bad,message", [
-    ({"model": "heavy"}, "model must be one of lite, full"),
-    ({"hand": "both"}, "hand must be one of any, left, right"),
     ({"max_hands": 0}, "max_hands must be at least 1"),
     ({"min_detection_confidence": 1.5}, "min_detection_confidence must be within"),
     ({"intra_op_threads": 0}, "intra_op_threads must be at least 1"),
@@ -158,6 +156,11 @@ def test_models_from_another_converter_version_are_unavailable(monkeypatch, tmp_
 def test_bad_options_are_named(bad, message):
     with pytest.raises(PluginError, match=message):
         onnx_hands.OnnxHands(options(**bad))
+
+
+def test_model_and_hand_are_enumerated_options():
+    assert "model must be one of lite, full" in onnx_hands.OPTIONS["model"].problem("model", "heavy")
+    assert "hand must be one of any, left, right" in onnx_hands.OPTIONS["hand"].problem("hand", "both")
 
 
 # -- real photos ------------------------------------------------------------------------------

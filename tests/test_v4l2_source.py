@@ -301,11 +301,15 @@ def test_no_camera_at_all(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("bad, message", [
     ({"buffers": 0}, "buffers must be 1-10"), ({"fourcc": "MJPEG"}, "fourcc must be 4"),
-    ({"fps": -1.0}, "fps must be positive"), ({"emulate": "replay"}, "emulate must be"),
+    ({"fps": -1.0}, "fps must be positive"),
 ])
 def test_bad_options_are_plugin_errors(bad, message):
     with pytest.raises(PluginError, match=message):
         vs._factory(_opts(**bad), _ctx())
+
+
+def test_emulate_is_an_enumerated_option():
+    assert "emulate must be one of , fake, not 'replay'" in vs.OPTIONS["emulate"].problem("emulate", "replay")
 
 
 def test_emulated_webcam_through_the_plugin_host(host):
