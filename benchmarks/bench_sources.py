@@ -8,10 +8,9 @@ in this one process:
 * bare loop (baseline): the emulated camera's own output consumed directly — the V4L2 fake
   backend's `read()`, or the OAK fake's `MessageQueue.get()` + `getCvFrame()` — no agent code;
 * source only: the source plugin's `read()` with nothing behind it (its own bookkeeping);
-* agent: the source plugin → `color-markers` → `marker-depth` → the store's `Writer`
-  (frames, keypoints and points3d rows, as the recorder writes them) plus the trial video,
-  threaded as the recorder is: a capture thread only moves frames from `source.read()` into
-  an inbox, and the processing loop consumes the inbox.
+* agent: the real `Recorder` recording one trial from the source plugin → `color-markers` →
+  `marker-depth` → the store (frames, keypoints and points3d rows) plus the trial video; the
+  latency is taken when the 3D points are handed back, just before they are stored.
 
 Printed per source: frames expected/got, drops seen by the agent (the source's own count and
 the seq gaps a recorder would count; the camera drops nothing, so every drop is the agent's),
@@ -26,21 +25,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
 import tempfile
-import threading
 import time
 from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 
+from edge_agent import config as config_mod
+from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import default_host
-from edge_agent.store import Writer
-from edge_agent.store import store as st
-from edge_agent.types import PluginContext, canonical_name
-from edge_agent.video import VideoSink
+from edge_agent.recorder import Recorder
+from edge_agent.store import Store
+from edge_agent.types import PluginContext
 from edge_agent_plugins import depthai_source as ds
 from edge_agent_plugins import v4l2_source as vs
 from hil_mocks import synthetic_scene
@@ -130,77 +128,69 @@ def source_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path,
     return run
 
 
-def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path, seconds: float,
-               video: bool) -> Run:
-    host = default_host()
-    calibration = workdir / "camera.json"
-    ctx = PluginContext(config_dir=workdir, data_dir=workdir)
-    detector = host.get("detector", "color-markers").create({}, ctx)
-    estimator = host.get("estimator", "marker-depth").create({"calibration": str(calibration)}, ctx)
-    source = make_source(kind, device, opts, ctx)
-    writer = Writer(workdir / f"{kind}.db")
-    session = writer.run(lambda db: st.create_session(db, subject="bench", config={},
-                                                      plugins=[], workdir=workdir))
-    trial = writer.run(lambda db: st.start_trial(
-        db, session_id=session.id, index=0, go_t_ns=time.monotonic_ns(),
-        start_t_ns=time.monotonic_ns(), kinematics={}, video_path="", timestamps_path=""))
-    sink = VideoSink(workdir / f"{kind}.avi", workdir / f"{kind}.timestamps.csv",
-                     opts["fps"]) if video else None
-    run = Run()
-    n_points = 0
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    stop = threading.Event()
+class _BenchPlugins:
+    """The emulated camera as a source plugin and marker-depth with a stopwatch, so the agent
+    run is the real `Recorder` (capture thread, inbox, writer, video), not a copy of it."""
 
-    def capture() -> None:
-        while not stop.is_set():
-            frame = source.read(0.5)
-            if frame is not None:
-                inbox.put(frame)
-        inbox.put(None)
+    def __init__(self) -> None:
+        self.make_source = None
+        self.latency_ns: list[int] = []
+        self.n_points = 0
+        self.kind = "v4l2"
 
-    source.open()
+    @hookimpl
+    def register_sources(self, register):
+        register("bench-camera", lambda options, ctx: self.make_source(ctx))
+
+    @hookimpl
+    def register_estimators(self, register):
+        plugins = self
+
+        class Timed:
+            def __init__(self, options, ctx):
+                self.inner = marker_depth.create(options, ctx)
+
+            def estimate(self, kps, frame):
+                pts = self.inner.estimate(kps, frame)
+                captured_ns = frame.device_t_ns if plugins.kind == "v4l2" else frame.t_ns
+                plugins.latency_ns.append(time.monotonic_ns() - captured_ns)
+                plugins.n_points += len(pts.points)
+                return pts
+
+        marker_depth = HOST.get("estimator", "marker-depth")
+        register("timed-marker-depth", Timed, options=marker_depth.options,
+                 requires=marker_depth.requires)
+
+
+HOST = default_host()
+BENCH = _BenchPlugins()
+HOST.add(BENCH, name="bench-sources", origin="benchmark")
+
+
+def agent_loop(kind: str, device: ScenarioDevice, opts: dict, workdir: Path,
+               seconds: float) -> Run:
+    """The whole agent: the `Recorder` records one trial of `seconds` from the source."""
+    BENCH.kind, BENCH.latency_ns, BENCH.n_points = kind, [], 0
+    BENCH.make_source = lambda ctx: make_source(kind, device, opts, ctx)
+    cfg = config_mod.parse({
+        "store": {"path": str(workdir / f"{kind}.db")},
+        "source": {"plugin": "bench-camera"},
+        "detector": {"plugin": "color-markers"},
+        "estimator": {"plugin": "timed-marker-depth", "calibration": str(workdir / "camera.json")},
+        "session": {"subject": "bench", "trials": 1, "trial_duration_s": seconds,
+                    "pre_roll_s": 0.0},
+    }, HOST, base_dir=workdir)
+    rec = Recorder(cfg, HOST, workdir=workdir, go_schedule_ns=[time.monotonic_ns() + int(0.5e9)])
     cpu0 = time.process_time()
-    reader = threading.Thread(target=capture, name="capture", daemon=True)
-    reader.start()
-    threading.Timer(seconds, stop.set).start()
-    index = 0
-    backlog = 0
-    while (frame := inbox.get()) is not None:
-        backlog = max(backlog, inbox.qsize())
-        dropped = frame.seq - run.seqs[-1] - 1 if run.seqs else 0
-        run.seqs.append(frame.seq)
-        writer.insert("frames", {"trial_id": trial.id, "frame_index": index, "seq": frame.seq,
-                                 "t_ns": frame.t_ns, "device_t_ns": frame.device_t_ns,
-                                 "dropped_before": max(dropped, 0)})
-        if sink is not None:
-            sink.write(frame.image, index, frame.t_ns)
-        kps = detector.detect(frame)
-        writer.insert_many("keypoints", [
-            {"trial_id": trial.id, "frame_index": index, "name": canonical_name(k.name),
-             "u_px": k.u_px, "v_px": k.v_px, "confidence": k.confidence,
-             "radius_px": k.radius_px} for k in kps.points.values()])
-        pts = estimator.estimate(kps, frame)
-        writer.insert_many("points3d", [
-            {"trial_id": trial.id, "frame_index": index, "name": canonical_name(p.name),
-             "x_mm": p.x_mm, "y_mm": p.y_mm, "z_mm": p.z_mm, "quality": p.quality}
-            for p in pts.points.values()])
-        n_points += len(pts.points)
-        captured_ns = frame.device_t_ns if kind == "v4l2" else frame.t_ns
-        run.latency_ns.append(time.monotonic_ns() - captured_ns)
-        index += 1
+    (trial,) = rec.run()
+    run = Run()
     run.cpu_s = time.process_time() - cpu0
-    reader.join()
-    health = source.health()
-    source.close()
-    if sink is not None:
-        sink.close()
-    writer.flush()
-    stored = writer.run(lambda db: db.execute(
-        "select count(*) from frames where trial_id = ?", [trial.id]).fetchone()[0])
-    writer.close()
-    run.extra = {"source_dropped": health.n_dropped, "stored_frames": stored,
-                 "points_per_frame": n_points / max(index, 1), "fps": health.fps,
-                 "max_backlog": backlog}
+    run.latency_ns = BENCH.latency_ns
+    with Store(cfg.store_path) as store:
+        run.seqs = [f["seq"] for f in store.frames(trial.id)]
+    health = rec.source.health()
+    run.extra = {"source_dropped": health.n_dropped, "stored_frames": trial.n_frames,
+                 "points_per_frame": BENCH.n_points / max(len(run.seqs), 1), "fps": health.fps}
     return run
 
 
@@ -211,7 +201,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--sources", default="v4l2,depthai")
-    ap.add_argument("--no-video", action="store_true", help="leave the trial video out")
     ap.add_argument("--json", action="store_true", help="also print one JSON summary line")
     args = ap.parse_args(argv)
     kinds = [k.strip() for k in args.sources.split(",") if k.strip()]
@@ -232,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             alone = source_loop(kind, camera(args.width, args.height, args.fps, images), opts,
                                 workdir, args.seconds)
             agent = agent_loop(kind, camera(args.width, args.height, args.fps, images), opts,
-                               workdir, args.seconds, video=not args.no_video)
+                               workdir, args.seconds)
             b50, a50 = percentile_ms(bare.latency_ns, 50), percentile_ms(agent.latency_ns, 50)
             b_cpu = bare.cpu_s / max(len(bare.seqs), 1) * 1e3
             a_cpu = agent.cpu_s / max(len(agent.seqs), 1) * 1e3
@@ -252,11 +241,9 @@ def main(argv: list[str] | None = None) -> int:
                 "bare_cpu_ms_per_frame": b_cpu, "agent_cpu_ms_per_frame": a_cpu,
                 "cpu_ratio": a_cpu / b_cpu if b_cpu > 0 else float("inf"),
                 "points_per_frame": agent.extra["points_per_frame"],
-                "max_inbox_backlog": agent.extra["max_backlog"],
             }
-    print(f"{args.seconds:g} s at {args.fps:g} fps, {args.width}x{args.height}, "
-          f"video {'off' if args.no_video else 'on'}; pipeline: source -> color-markers -> "
-          "marker-depth -> store")
+    print(f"{args.seconds:g} s at {args.fps:g} fps, {args.width}x{args.height}; pipeline: the "
+          "recorder with source -> color-markers -> marker-depth -> store + trial video")
     for kind, r in results.items():
         print(f"\n[{kind}]  frames expected {r['expected_frames']}, bare {r['bare_frames']}, "
               f"agent {r['agent_frames']} (stored {r['stored_frames']})")
@@ -268,14 +255,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['source_only_latency_ms_p50']:.3f} ms  CPU "
               f"{r['source_only_cpu_ms_per_frame']:.3f} ms/frame, {r['source_only_frames']} "
               f"frames, {r['source_only_drops']} drops")
-        print(f"  capture->queued to the store (agent)  p50 {r['agent_latency_ms_p50']:.3f} ms  "
+        print(f"  capture->3D points, about to be stored (agent)  p50 {r['agent_latency_ms_p50']:.3f} ms  "
               f"p99 {r['agent_latency_ms_p99']:.3f} ms")
         print(f"  per-frame overhead capture->store: {r['overhead_ms_per_frame']:.3f} ms "
               f"(p50 difference)")
         print(f"  CPU per frame: bare {r['bare_cpu_ms_per_frame']:.3f} ms, agent "
               f"{r['agent_cpu_ms_per_frame']:.3f} ms, ratio {r['cpu_ratio']:.1f}x; "
-              f"{r['points_per_frame']:.2f} 3D points per frame; largest inbox backlog "
-              f"{r['max_inbox_backlog']} frames")
+              f"{r['points_per_frame']:.2f} 3D points per frame")
     if args.json:
         print(json.dumps(results))
     lost = {k: r for k, r in results.items()

@@ -33,6 +33,10 @@ from .video import VideoSink
 
 log = logging.getLogger(__name__)
 
+#: Frames and samples are buffered this much longer than the pre-roll, so a GO that is
+#: handled a little late (its device time maps before its arrival; the loop was busy) still
+#: finds its whole pre-roll.
+BUFFER_MARGIN_NS = int(0.5e9)
 #: How long after a trial's end the recorder waits for late frames and samples.
 SETTLE_S = 0.4
 #: After this long past a trial's end without a later frame, it ends anyway (stalled source).
@@ -286,7 +290,7 @@ class Recorder:
             self._process(frame)
         else:
             self._frames.append(frame)
-            horizon = frame.t_ns - self.pre_roll_ns - int(0.1e9)
+            horizon = frame.t_ns - self.pre_roll_ns - BUFFER_MARGIN_NS
             while self._frames and self._frames[0].t_ns < horizon:
                 self._frames.popleft()
 
@@ -311,7 +315,7 @@ class Recorder:
             self.writer.insert("tracker_samples", _sample_row(trial.info.id, sample))
             return
         self._samples.append(sample)
-        horizon = sample.t_ns - self.pre_roll_ns - int(0.1e9)
+        horizon = sample.t_ns - self.pre_roll_ns - BUFFER_MARGIN_NS
         while self._samples and self._samples[0].t_ns < horizon:
             self._samples.popleft()
 

@@ -84,3 +84,15 @@ def test_full_database_is_a_clear_error_and_keeps_committed_rows(tmp_path):
     writer.close()
     with Store(tmp_path / "full.db") as store:
         assert store.sessions()[0]["subject"] == "F"
+
+
+def test_run_commits_at_once_not_at_the_end_of_the_batch_interval(tmp_path):
+    import time
+
+    from edge_agent.store import Writer
+
+    writer = Writer(tmp_path / "fast.db", flush_interval_s=2.0)
+    t0 = time.monotonic()
+    assert writer.run(lambda db: db.execute("select 41 + 1").fetchone()[0]) == 42
+    assert time.monotonic() - t0 < 1.0
+    writer.close()

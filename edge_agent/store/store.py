@@ -187,11 +187,11 @@ class Writer:
         return fut
 
     def run(self, fn: Callable[[sqlite_utils.Database], Any], timeout_s: float = 30) -> Any:
-        """`call` and wait for the batch that ran it to be committed."""
+        """`call` and wait for the batch that ran it to be committed. The flush is queued
+        right behind the call so the batch commits now, not at the end of its interval."""
         fut = self.call(fn)
-        result = fut.result(timeout=timeout_s)
         self.flush(timeout_s)
-        return result
+        return fut.result(timeout=timeout_s)
 
     def flush(self, timeout_s: float = 30) -> None:
         done = threading.Event()
