@@ -31,10 +31,11 @@ class Notifier:
         if not self.address:
             return
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+            sock.setblocking(False)  # a full queue must never stall the recorder loop
             try:
                 sock.sendto(message.encode(), self.address)
             except OSError:
-                pass  # systemd went away: nothing to tell, and recording must go on
+                pass  # systemd is gone or not reading: recording must go on
 
     def ready(self) -> None:
         self.notify("READY=1")

@@ -22,6 +22,17 @@ def test_notifications_reach_the_socket(tmp_path):
         assert server.recv(64) == b"STOPPING=1"
 
 
+def test_a_reader_that_never_reads_does_not_block_the_sender(tmp_path):
+    path = str(tmp_path / "full")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as server:
+        server.bind(path)
+        n = Notifier({"NOTIFY_SOCKET": path})
+        t0 = time.monotonic()
+        for _ in range(2000):  # far beyond net.unix.max_dgram_qlen
+            n.notify("WATCHDOG=1")
+        assert time.monotonic() - t0 < 2.0
+
+
 def test_abstract_socket_names_and_no_systemd():
     assert Notifier({"NOTIFY_SOCKET": "@/org/x"}).address == "\0/org/x"
     quiet = Notifier({})
