@@ -136,6 +136,8 @@ class OnnxHands:
         self.min_presence = options["min_tracking_confidence"]
         self.hand = options["hand"]
         self._anchors = geo.ssd_anchor_centres()
+        self._palm_crop = _Crop(geo.PALM_INPUT_PX, cv2.BORDER_CONSTANT)
+        self._landmark_crop = _Crop(geo.LANDMARK_INPUT_PX, cv2.BORDER_REPLICATE)
         self._tracked: list[geo.Roi] = []
         self._shape: tuple[int, int] | None = None
         #: palm detector runs so far; tests and the benchmark read it
@@ -154,12 +156,11 @@ class OnnxHands:
         if chosen is None:
             return out
         height, width = image.shape[:2]
-        for name, (x, y) in zip(HAND_LANDMARKS, chosen.landmarks):
-            u, v = float(x) - 0.5, float(y) - 0.5
+        for name, (u, v) in zip(HAND_LANDMARKS, (chosen.landmarks - 0.5).tolist()):
             inside = -0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5
             out.points[name] = Keypoint2D(name, u, v, chosen.presence if inside else 0.0)
-        out.world_mm = {name: (float(p[0] * 1e3), float(p[1] * 1e3), float(p[2] * 1e3))
-                        for name, p in zip(HAND_LANDMARKS, chosen.world_m)}
+        out.world_mm = {name: tuple(p) for name, p in
+                        zip(HAND_LANDMARKS, (chosen.world_m * 1e3).tolist())}
         return out
 
     def close(self) -> None:
@@ -188,7 +189,7 @@ class OnnxHands:
         self.palm_runs += 1
         height, width = image.shape[:2]
         box = geo.letterbox_roi(width, height)
-        tensor = _crop(image, box, geo.PALM_INPUT_PX, cv2.BORDER_CONSTANT)
+        tensor = self._palm_crop(image, box)
         regressors, logits = self._palm.run(None, {"input": tensor})
         boxes, keypoints, scores = geo.decode_palms(regressors[0], logits[0], self._anchors,
                                                     self.min_detection)
@@ -204,35 +205,47 @@ class OnnxHands:
 
     def landmarks(self, image: np.ndarray, roi: geo.Roi) -> Hand | None:
         """The landmark model on one ROI; None when the hand presence is below threshold."""
-        tensor = _crop(image, roi, geo.LANDMARK_INPUT_PX, cv2.BORDER_REPLICATE)
+        tensor = self._landmark_crop(image, roi)
         raw, presence, left, world = self._landmark.run(None, {"input": tensor})
         presence = float(presence.reshape(-1)[0])
         if presence < self.min_presence:
             return None
         xy = geo.tensor_to_image(raw.reshape(21, 3)[:, :2] / geo.LANDMARK_INPUT_PX, roi)
         return Hand(landmarks=xy,
-                    world_m=geo.rotate_world(world.reshape(21, 3).astype(np.float64),
-                                             roi.rotation),
+                    world_m=geo.rotate_world(world.reshape(21, 3), roi.rotation),
                     presence=presence, left_score=float(left.reshape(-1)[0]),
                     next_roi=geo.landmarks_roi(xy))
 
 
-def _crop(image: np.ndarray, roi: geo.Roi, size: int, border: int) -> np.ndarray:
-    """The (1, 3, size, size) RGB tensor in [0, 1] of `roi`, as ImageToTensor makes it.
+class _Crop:
+    """The (1, 3, size, size) BGR pixel tensor of a ROI, as ImageToTensor makes it.
 
-    Channels-first because the provisioned models take NCHW (one transpose fewer per frame).
+    The provisioned models take channels-first BGR values 0–255 (their [0, 1] RGB normalisation
+    is folded into the first convolution), so the crop is one affine warp and one copy. Both
+    buffers (750 kB for the landmark model) are reused from frame to frame rather than
+    allocated and faulted in again each time; the tensor is valid until the next call, which
+    is all a session run needs.
     """
-    patch = cv2.warpAffine(image, geo.crop_matrix(roi, size), (size, size),
-                           flags=cv2.INTER_LINEAR, borderMode=border, borderValue=(0, 0, 0))
-    return cv2.dnn.blobFromImage(patch, scalefactor=1.0 / 255.0, swapRB=True)
+
+    def __init__(self, size: int, border: int) -> None:
+        self.size, self.border = size, border
+        self.patch = np.empty((size, size, 3), np.uint8)
+        self.tensor = np.empty((1, 3, size, size), np.float32)
+
+    def __call__(self, image: np.ndarray, roi: geo.Roi) -> np.ndarray:
+        cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
+                       dst=self.patch, flags=cv2.INTER_LINEAR, borderMode=self.border,
+                       borderValue=(0, 0, 0))
+        np.copyto(self.tensor[0], self.patch.transpose(2, 0, 1))
+        return self.tensor
 
 
 def pick_hand(hands: list[Hand], which: str) -> Hand | None:
     """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
     if which != "any":
         hands = [h for h in hands if h.side == which]
-    if not hands:
-        return None
+    if len(hands) < 2:
+        return hands[0] if hands else None
     return max(hands, key=lambda h: float(np.prod(np.ptp(h.landmarks, axis=0))))
 
 

@@ -34,6 +34,8 @@ LANDMARK_ROI_SCALE, LANDMARK_ROI_SHIFT_Y = 2.0, -0.1
 #: HandLandmarksToRectCalculator looks only at the palm and the fingers' bases.
 ROI_LANDMARKS = (0, 1, 2, 3, 5, 6, 9, 10, 13, 14, 17, 18)
 WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP = 0, 5, 9, 13
+_ROI_LANDMARKS = np.array(ROI_LANDMARKS)
+_AXIS_LANDMARKS = np.array((WRIST, INDEX_MCP, MIDDLE_MCP, RING_MCP))
 
 
 @dataclass(frozen=True)
@@ -144,20 +146,26 @@ def letterbox_roi(width: int, height: int) -> Roi:
 
 
 def tensor_to_image(points: np.ndarray, roi: Roi) -> np.ndarray:
-    """Tensor-normalised points in a crop of `roi` → image px (LandmarkProjectionCalculator)."""
-    x, y = points[..., 0] - 0.5, points[..., 1] - 0.5
+    """Tensor-normalised points in a crop of `roi` → image px (LandmarkProjectionCalculator).
+
+    One affine product: this runs on every frame, where a chain of small numpy steps costs
+    more than the arithmetic.
+    """
     c, s = math.cos(roi.rotation), math.sin(roi.rotation)
-    return np.stack([roi.cx + (c * x * roi.w - s * y * roi.h),
-                     roi.cy + (s * x * roi.w + c * y * roi.h)], axis=-1)
+    w, h = roi.w, roi.h
+    linear = np.array(((c * w, s * w), (-s * h, c * h)))
+    offset = np.array((roi.cx - 0.5 * (c * w - s * h), roi.cy - 0.5 * (s * w + c * h)))
+    return points @ linear + offset
 
 
 def crop_matrix(roi: Roi, out_px: int) -> np.ndarray:
     """2×3 affine taking image px to the `out_px`-square crop of `roi` (for cv2.warpAffine)."""
     c, s = math.cos(roi.rotation), math.sin(roi.rotation)
     sx, sy = out_px / roi.w, out_px / roi.h
-    a = np.array([[c * sx, s * sx], [-s * sy, c * sy]])
-    b = np.array([out_px / 2.0, out_px / 2.0]) - a @ np.array([roi.cx, roi.cy])
-    return np.hstack([a, b[:, None]])
+    a00, a01, a10, a11 = c * sx, s * sx, -s * sy, c * sy
+    half = out_px / 2.0
+    return np.array(((a00, a01, half - a00 * roi.cx - a01 * roi.cy),
+                     (a10, a11, half - a10 * roi.cx - a11 * roi.cy)))
 
 
 def transform_roi(roi: Roi, *, scale: float, shift_y: float, shift_x: float = 0.0,
@@ -172,7 +180,7 @@ def transform_roi(roi: Roi, *, scale: float, shift_y: float, shift_x: float = 0.
     return Roi(roi.cx + dx, roi.cy + dy, w * scale, h * scale, normalize_radians(roi.rotation))
 
 
-def _rotation(start: np.ndarray, end: np.ndarray) -> float:
+def _rotation(start, end) -> float:
     """Angle that turns the start→end vector upright (target 90°, y down)."""
     return normalize_radians(math.pi / 2 - math.atan2(-(end[1] - start[1]), end[0] - start[0]))
 
@@ -186,30 +194,27 @@ def palm_roi(palm: Palm) -> Roi:
 
 
 def landmarks_roi(landmarks_px: np.ndarray) -> Roi:
-    """21 landmarks (px) → next frame's ROI (HandLandmarksToRect, then 2×, shifted up)."""
-    pts = landmarks_px[list(ROI_LANDMARKS)]
-    base = (landmarks_px[INDEX_MCP] + landmarks_px[RING_MCP]) / 2.0
-    rotation = _rotation(landmarks_px[WRIST], (base + landmarks_px[MIDDLE_MCP]) / 2.0)
-    centre = (pts.min(0) + pts.max(0)) / 2.0
-    c, s = math.cos(-rotation), math.sin(-rotation)
-    d = pts - centre
-    local = np.stack([d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c], axis=1)
-    lo, hi = local.min(0), local.max(0)
-    mid = (lo + hi) / 2.0
+    """21 landmarks (px) → next frame's ROI (HandLandmarksToRect, then 2×, shifted up).
+
+    The box is the palm points' extent along the hand's own axes; its centre is found in those
+    axes and turned back (MediaPipe subtracts the axis-aligned centre first, which a rotation
+    about the origin makes unnecessary).
+    """
+    wrist, index, middle, ring = landmarks_px[_AXIS_LANDMARKS].tolist()
+    rotation = _rotation(wrist, ((index[0] + ring[0]) / 4 + middle[0] / 2,
+                                 (index[1] + ring[1]) / 4 + middle[1] / 2))
     c, s = math.cos(rotation), math.sin(rotation)
-    cx = centre[0] + mid[0] * c - mid[1] * s
-    cy = centre[1] + mid[0] * s + mid[1] * c
-    raw = Roi(float(cx), float(cy), float(hi[0] - lo[0]), float(hi[1] - lo[1]), rotation)
+    local = landmarks_px[_ROI_LANDMARKS] @ np.array(((c, -s), (s, c)))
+    (x0, y0), (x1, y1) = local.min(0).tolist(), local.max(0).tolist()
+    mx, my = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    raw = Roi(mx * c - my * s, mx * s + my * c, x1 - x0, y1 - y0, rotation)
     return transform_roi(raw, scale=LANDMARK_ROI_SCALE, shift_y=LANDMARK_ROI_SHIFT_Y)
 
 
 def rotate_world(world_m: np.ndarray, rotation: float) -> np.ndarray:
     """World landmarks of a rotated crop → upright (WorldLandmarkProjectionCalculator)."""
     c, s = math.cos(rotation), math.sin(rotation)
-    out = world_m.copy()
-    out[:, 0] = c * world_m[:, 0] - s * world_m[:, 1]
-    out[:, 1] = s * world_m[:, 0] + c * world_m[:, 1]
-    return out
+    return world_m @ np.array(((c, s, 0.0), (-s, c, 0.0), (0.0, 0.0, 1.0)))
 
 
 def roi_iou(a: Roi, b: Roi) -> float:

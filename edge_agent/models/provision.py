@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Callable
 
 from . import CATALOG, MANIFEST, data_dir
-from .tflite_to_onnx import CONVERTER_VERSION, UnsupportedModel, convert
+from .pixel_input import fold_pixel_input
+from .tflite_to_onnx import CONVERTER_VERSION, convert
 
 MEDIAPIPE_VERSION = "0.10.21"
 WHEEL_PREFIX = "mediapipe/modules/"
@@ -55,8 +56,11 @@ OUTPUT_NAMES = {
     "hand_landmark": ["landmarks", "hand_presence", "handedness", "world_landmarks"],
 }
 
-#: The ONNX models take (1, 3, H, W) RGB in [0, 1]: the detector builds that directly.
+#: The ONNX models take (1, 3, H, W) channels first (saving a transpose in the graph), and
+#: BGR pixel values 0–255: the models' own RGB-in-[0, 1] normalisation is folded into their
+#: first convolution, so the detector copies its crop into the tensor and nothing more.
 INPUT_LAYOUT = "nchw"
+PIXEL_SCALE = 1.0 / 255.0
 
 #: The MediaPipe Tasks bundle layout HandLandmarker expects (only the full pair carries the
 #: metadata Tasks needs).
@@ -161,9 +165,11 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
         family = stem.rsplit("_", 1)[0]
         log(f"converting {name}")
         try:
-            model = convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"],
-                            graph_name=stem, input_layout=INPUT_LAYOUT)
-        except UnsupportedModel as exc:  # only if the pinned bytes changed, which sha256 forbids
+            model = fold_pixel_input(
+                convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"],
+                        graph_name=stem, input_layout=INPUT_LAYOUT),
+                input_name="input", scale=PIXEL_SCALE, reverse_channels=True)
+        except ValueError as exc:  # UnsupportedModel or no fold: only if the pinned bytes changed
             raise ProvisionError(f"{name}: {exc}") from None
         written[f"{stem}.onnx"] = model.SerializeToString()
     written["hand_landmarker.task"] = _task_bundle(originals)

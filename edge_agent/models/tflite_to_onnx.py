@@ -27,7 +27,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-CONVERTER_VERSION = 2
+#: Version of the ONNX files provisioning writes (this converter and the pixel-input fold of
+#: `pixel_input.py`): a manifest with another one makes the detector ask for provisioning.
+CONVERTER_VERSION = 3
 OPSET = 17
 
 _NHWC_TO_NCHW = (0, 3, 1, 2)
@@ -52,7 +54,7 @@ def convert(tflite_bytes: bytes, *, output_names: Sequence[str] | None = None,
     """Convert a float TFLite model to an `onnx.ModelProto` (checked by `onnx.checker`).
 
     `input_layout="nchw"` declares 4-D inputs channels-first, so a caller that builds NCHW
-    tensors itself (cv2.dnn.blobFromImage) saves the graph's leading Transpose.
+    tensors itself (from a crop, as `onnx-hands` does) saves the graph's leading Transpose.
     """
     import onnx
 

@@ -1,0 +1,79 @@
+"""Folding the input normalisation into the first convolution: same model, camera pixels in."""
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from edge_agent import models
+from edge_agent.models.pixel_input import fold_pixel_input
+from edge_agent.models.provision import INPUT_LAYOUT, OUTPUT_NAMES, PIXEL_SCALE, SOURCES
+from edge_agent.models.tflite_to_onnx import convert
+
+
+def run(model, x):
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, {"input": x})
+
+
+def conv_model(*, group=1, first_op="Conv", channels=3):
+    rng = np.random.default_rng(0)
+    weight = rng.normal(size=(4 * group, channels // group, 3, 3)).astype(np.float32)
+    bias = rng.normal(size=(4 * group,)).astype(np.float32)
+    nodes = [helper.make_node("Conv", ["x0", "w", "b"], ["y"], pads=[1, 1, 1, 1], group=group)]
+    if first_op == "Conv":
+        nodes[0].input[0] = "input"
+    else:
+        nodes.insert(0, helper.make_node(first_op, ["input"], ["x0"]))
+    graph = helper.make_graph(
+        nodes, "g", [helper.make_tensor_value_info("input", TensorProto.FLOAT,
+                                                   [1, channels, 8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        [numpy_helper.from_array(weight, "w"), numpy_helper.from_array(bias, "b")])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_a_folded_conv_on_bgr_bytes_equals_the_original_on_normalised_rgb():
+    rng = np.random.default_rng(1)
+    bgr = rng.integers(0, 256, (1, 3, 8, 8)).astype(np.float32)
+    expected = run(conv_model(), bgr[:, ::-1] / 255.0)[0]
+    folded = fold_pixel_input(conv_model(), input_name="input", scale=1 / 255,
+                              reverse_channels=True)
+    got = run(folded, bgr)[0]
+    assert np.abs(got - expected).max() < 1e-5
+    # the zero padding means pixel value 0 in both, so the borders agree as well as the middle
+    assert np.abs(got[..., 0, :] - expected[..., 0, :]).max() < 1e-5
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"first_op": "Relu"}, "feeds Relu"),
+    ({"group": 3}, "grouped"),
+])
+def test_a_model_the_fold_does_not_fit_is_refused(kw, message):
+    with pytest.raises(ValueError, match=message):
+        fold_pixel_input(conv_model(**kw), input_name="input", scale=1 / 255,
+                         reverse_channels=True)
+
+
+@pytest.fixture(scope="module")
+def real_models():
+    try:
+        return {n: models.model_path(n).read_bytes() for n in SOURCES}
+    except models.ModelMissing as exc:
+        pytest.skip(f"models not provisioned on this machine ({exc})")
+
+
+@pytest.mark.parametrize("name", sorted(SOURCES))
+def test_the_provisioned_models_are_the_converted_ones_taking_pixels(real_models, name):
+    stem = name.removesuffix(".tflite")
+    family = stem.rsplit("_", 1)[0]
+    size = 192 if family == "palm_detection" else 224
+    converted = convert(real_models[name], output_names=OUTPUT_NAMES[family],
+                        input_names=["input"], graph_name=stem, input_layout=INPUT_LAYOUT)
+    provisioned = ort.InferenceSession(str(models.model_path(f"{stem}.onnx")),
+                                       providers=["CPUExecutionProvider"])
+    bgr = np.random.default_rng(2).integers(0, 256, (1, 3, size, size)).astype(np.float32)
+    expected = run(converted, np.ascontiguousarray(bgr[:, ::-1]) * np.float32(PIXEL_SCALE))
+    got = provisioned.run(None, {"input": bgr})
+    for e, g in zip(expected, got):
+        assert np.abs(e - g).max() <= 1e-3 * max(1.0, float(np.abs(e).max()))
