@@ -5,6 +5,11 @@ opencv-doc, see tests/data/hands/README.md) sliding and turning slowly across th
 tracking has something to follow. Rounds are interleaved (each detector runs the whole clip
 once per round, in turn) so that load from other processes spreads over all of them.
 
+Each frame is rendered just before it is timed, as a source hands over a frame it has just
+decoded or converted (and the recorder has just encoded it to the trial video): a clip of
+pre-rendered frames (55 MB at 60 frames) would make every detector read its frame from main
+memory instead, which no live pipeline does. `--cold-frames` times that case instead.
+
 Each row is compared with MediaPipe's own time on the same frames: `onnx-hands` against
 `mediapipe-hands` with the same model and mode, `color-markers` against MediaPipe lite in
 tracking mode. Without mediapipe installed, the ratios are to `onnx-hands` lite with palm
@@ -33,19 +38,30 @@ PHOTO = Path(__file__).resolve().parent.parent / "tests" / "data" / "hands" / "h
 WIDTH, HEIGHT = 640, 480
 
 
-def clip(n: int) -> list[np.ndarray]:
+class Clip:
     """`n` frames of the hand photo moving a few px and turning a little per frame."""
-    image = cv2.imread(str(PHOTO))
-    if image is None:
-        sys.exit(f"bench_detectors: missing {PHOTO}")
-    image = cv2.resize(image, (WIDTH, HEIGHT))
-    frames = []
-    for i in range(n):
-        angle = 8.0 * math.sin(2 * math.pi * i / n)
+
+    def __init__(self, n: int, *, prerender: bool = False) -> None:
+        image = cv2.imread(str(PHOTO))
+        if image is None:
+            sys.exit(f"bench_detectors: missing {PHOTO}")
+        self.photo = cv2.resize(image, (WIDTH, HEIGHT))
+        self.n = n
+        self._frames = [self.render(i) for i in range(n)] if prerender else None
+
+    def __len__(self) -> int:
+        return self.n
+
+    def render(self, i: int) -> np.ndarray:
+        angle = 8.0 * math.sin(2 * math.pi * i / self.n)
         m = cv2.getRotationMatrix2D((WIDTH / 2, HEIGHT / 2), angle, 1.0)
-        m[:, 2] += (40.0 * math.sin(2 * math.pi * i / n), 20.0 * math.cos(2 * math.pi * i / n))
-        frames.append(cv2.warpAffine(image, m, (WIDTH, HEIGHT), borderMode=cv2.BORDER_REPLICATE))
-    return frames
+        m[:, 2] += (40.0 * math.sin(2 * math.pi * i / self.n),
+                    20.0 * math.cos(2 * math.pi * i / self.n))
+        return cv2.warpAffine(self.photo, m, (WIDTH, HEIGHT), borderMode=cv2.BORDER_REPLICATE)
+
+    def frame(self, i: int) -> np.ndarray:
+        """Frame `i`: freshly rendered, or read back from the pre-rendered clip."""
+        return self._frames[i] if self._frames is not None else self.render(i)
 
 
 def thread_suffix(n: int, threads: list[int]) -> str:
@@ -84,13 +100,15 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="passes over the clip per detector")
     parser.add_argument("--threads", default="1",
                         help="onnx-hands intra-op thread counts to compare, e.g. 1,2")
+    parser.add_argument("--cold-frames", action="store_true",
+                        help="pre-render the clip, so each frame is read from main memory")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     args = parser.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
 
     host = default_host()
     ctx = PluginContext(config_dir=Path.cwd(), data_dir=Path.cwd())
-    frames = clip(args.frames)
+    frames = Clip(args.frames, prerender=args.cold_frames)
     runs, notes = {}, []
     for label, plugin, options in configs(threads):
         try:
@@ -107,19 +125,19 @@ def main() -> None:
         sys.exit("bench_detectors: onnx-hands is unavailable; " + "; ".join(notes))
 
     for run in runs.values():  # warm-up: first inference allocates, first frame detects
-        for image in frames[:5]:
-            run["detector"].detect(Frame(image=image, t_ns=0, seq=0))
+        for i in range(5):
+            run["detector"].detect(Frame(image=frames.frame(i), t_ns=0, seq=0))
         run["palm_runs0"] = getattr(run["detector"], "palm_runs", 0)
     for _ in range(args.rounds):
         for run in runs.values():
             det = run["detector"]
-            cpu0 = time.process_time()
-            for i, image in enumerate(frames):
-                t0 = time.perf_counter_ns()
+            for i in range(len(frames)):
+                image = frames.frame(i)
+                cpu0, t0 = time.process_time_ns(), time.perf_counter_ns()
                 kp = det.detect(Frame(image=image, t_ns=t0, seq=i))
                 run["ms"].append((time.perf_counter_ns() - t0) / 1e6)
+                run["cpu_s"] += (time.process_time_ns() - cpu0) / 1e9
                 run["found"] += bool(kp.points)
-            run["cpu_s"] += time.process_time() - cpu0
 
     fallback = "onnx-hands lite every-frame" + thread_suffix(threads[0], threads)
     rows = []
@@ -146,11 +164,13 @@ def main() -> None:
                      "not to MediaPipe")
     if args.json:
         print(json.dumps({"frame": [WIDTH, HEIGHT], "frames": len(frames), "rounds": args.rounds,
+                          "cold_frames": args.cold_frames,
                           "mediapipe": have_mediapipe, "note": baseline_note,
                           "unavailable": notes, "rows": rows}, indent=2))
         return
     print(f"per-frame detector latency at {WIDTH}x{HEIGHT}, {len(frames)} frames × "
-          f"{args.rounds} rounds, interleaved")
+          f"{args.rounds} rounds, interleaved, "
+          f"{'frames pre-rendered (cold)' if args.cold_frames else 'each frame fresh'}")
     for note in notes:
         print(f"  unavailable: {note}")
     print(f"  {baseline_note}")
