@@ -70,6 +70,11 @@ class Keypoints2D:
     points: dict[str, Keypoint2D] = field(default_factory=dict)
     #: Optional metric model points in a hand frame (mm), e.g. MediaPipe world landmarks.
     world_mm: dict[str, tuple[float, float, float]] | None = None
+    #: Which of the subject's hands the points belong to, "left" or "right" (camera image not
+    #: mirrored), and the detector's confidence in that label in [0, 1]; None when the
+    #: detector does not tell hands apart.
+    hand: str | None = None
+    hand_score: float | None = None
 
     def get(self, name: str) -> Keypoint2D | None:
         return self.points.get(name) or self.points.get(_reverse_alias(name))

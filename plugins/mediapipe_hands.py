@@ -35,6 +35,7 @@ HANDS = ("any", "left", "right")
 #: MediaPipe labels handedness as if the image were a mirrored selfie; our cameras are not
 #: mirrored, so its "Left" is the subject's right hand.
 _MEDIAPIPE_LABEL = {"left": "Right", "right": "Left"}
+_SIDE_OF_LABEL = {label: side for side, label in _MEDIAPIPE_LABEL.items()}
 
 OPTIONS = {
     "model": Option(str, "lite", "palm and landmark models: lite (fast, as onnx-hands) or full",
@@ -111,6 +112,7 @@ class MediaPipeHands:
             return out
         out.points = chosen["points"]
         out.world_mm = chosen["world_mm"]
+        out.hand, out.hand_score = _SIDE_OF_LABEL[chosen["label"]], chosen["score"]
         return out
 
     def close(self) -> None:

@@ -101,6 +101,11 @@ class Hand:
     def side(self) -> str:
         return _SIDE_OF_LEFT_SCORE[self.left_score >= 0.5]
 
+    @property
+    def side_score(self) -> float:
+        """The handedness model's confidence in `side`."""
+        return max(self.left_score, 1.0 - self.left_score)
+
 
 class OnnxHands:
     """One palm-detector and one landmark session; keeps the ROIs it is tracking."""
@@ -161,6 +166,7 @@ class OnnxHands:
             out.points[name] = Keypoint2D(name, u, v, chosen.presence if inside else 0.0)
         out.world_mm = {name: tuple(p) for name, p in
                         zip(HAND_LANDMARKS, (chosen.world_m * 1e3).tolist())}
+        out.hand, out.hand_score = chosen.side, chosen.side_score
         return out
 
     def close(self) -> None:

@@ -114,6 +114,8 @@ def test_matches_the_recorded_mediapipe_landmarks(provider, model):
         assert np.abs(got - want).max() < 0.5, name
         world = np.array([kp.world_mm[w["name"]] for w in hands[0]["world_mm"]])
         assert np.abs(world - [[w["x_mm"], w["y_mm"], w["z_mm"]] for w in hands[0]["world_mm"]]).max() < 0.5
+        assert kp.hand == {"Right": "left", "Left": "right"}[hands[0]["handedness"]], name
+        assert kp.hand_score == pytest.approx(hands[0]["handedness_score"], abs=1e-4), name
 
 
 @needs_mediapipe

@@ -77,6 +77,9 @@ def test_landmarks_agree_with_mediapipe(provider, model, name):
     world_got = np.array([kp.world_mm[w["name"]] for w in ref["world_mm"]])
     world_err = np.median(np.linalg.norm(world_got - world_want, axis=1))
     assert world_err <= MAX_MEDIAN_WORLD_ERROR_MM, f"{name} ({model}): world {world_err:.1f} mm"
+    # MediaPipe's label is for a mirrored selfie: its "Right" is the subject's left hand
+    assert kp.hand == {"Right": "left", "Left": "right"}[ref["handedness"]]
+    assert kp.hand_score == pytest.approx(ref["handedness_score"], abs=0.05)
 
 
 @pytest.mark.parametrize("model", ["lite", "full"])
