@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from edge_agent.plugins import PluginUnavailable, default_host
-from edge_agent.types import Frame, PluginContext
+from edge_agent.types import Frame, Keypoints2D, PluginContext
 
 PHOTO = Path(__file__).resolve().parent.parent / "tests" / "data" / "hands" / "hand_side_src.jpg"
 WIDTH, HEIGHT = 640, 480
@@ -85,6 +85,36 @@ def configs(threads: list[int]) -> list[tuple[str, str, dict]]:
     return out
 
 
+MODEL_ALONE = "lite landmark model alone"
+
+
+class LandmarkModelAlone:
+    """The lite landmark model run bare, as onnx-hands runs it: what the host gives the model.
+
+    On a shared virtual machine the host's speed drifts by tens of percent from one minute
+    to the next; this row, interleaved with the others, shows how much of a detector's time
+    is the model itself in this very run.
+    """
+
+    palm_runs = 0
+
+    def __init__(self) -> None:
+        import onnxruntime as ort
+
+        from edge_agent import models
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(str(models.model_path("hand_landmark_lite.onnx")),
+                                            options, providers=["CPUExecutionProvider"])
+        self.tensor = np.random.default_rng(0).integers(
+            0, 256, (1, 3, 224, 224)).astype(np.float32)
+
+    def detect(self, frame: Frame) -> Keypoints2D:
+        self.session.run(None, {"input": self.tensor})
+        return Keypoints2D(t_ns=frame.t_ns, seq=frame.seq)
+
+
 def baseline_of(plugin: str, options: dict, have_mediapipe: bool, fallback: str) -> str:
     if not have_mediapipe:
         return fallback
@@ -123,6 +153,8 @@ def main() -> None:
     have_mediapipe = any(r["plugin"] == "mediapipe-hands" for r in runs.values())
     if not any(r["plugin"] == "onnx-hands" for r in runs.values()):
         sys.exit("bench_detectors: onnx-hands is unavailable; " + "; ".join(notes))
+    runs[MODEL_ALONE] = {"plugin": "model", "options": {"model": "lite", "tracking": True},
+                         "detector": LandmarkModelAlone(), "ms": [], "found": 0, "cpu_s": 0.0}
 
     for run in runs.values():  # warm-up: first inference allocates, first frame detects
         for i in range(5):
@@ -153,6 +185,11 @@ def main() -> None:
                      "ratio": float(np.median(ms)) / base_ms,
                      "palm_runs_per_frame": (run["detector"].palm_runs - run["palm_runs0"])
                      / len(ms) if run["plugin"] == "onnx-hands" else None})
+    medians = {r["detector"]: r["median_ms"] for r in rows}
+    tracking = "onnx-hands lite tracking" + thread_suffix(threads[0], threads)
+    share_note = (f"{tracking}: {medians[tracking]:.2f} ms, of which the landmark model alone "
+                  f"takes {medians[MODEL_ALONE]:.2f} ms in this run; the rest is the crop, "
+                  "the projection and the next ROI" if tracking in medians else "")
     for run in runs.values():
         close = getattr(run["detector"], "close", None)
         if close:
@@ -166,6 +203,7 @@ def main() -> None:
         print(json.dumps({"frame": [WIDTH, HEIGHT], "frames": len(frames), "rounds": args.rounds,
                           "cold_frames": args.cold_frames,
                           "mediapipe": have_mediapipe, "note": baseline_note,
+                          "model_share": share_note,
                           "unavailable": notes, "rows": rows}, indent=2))
         return
     print(f"per-frame detector latency at {WIDTH}x{HEIGHT}, {len(frames)} frames × "
@@ -185,6 +223,8 @@ def main() -> None:
     print("ratio: median over the baseline's median; p10: the least disturbed decile on a "
           "shared machine; cpu: process CPU time per frame, all threads; palm/f: palm "
           "detector runs per frame")
+    if share_note:
+        print(share_note)
 
 
 if __name__ == "__main__":
