@@ -375,11 +375,14 @@ class Recorder:
         trial.n_frames += 1
         trial.n_dropped += dropped
         tid = trial.info.id
-        self.writer.insert("frames", {"trial_id": tid, "frame_index": index, "seq": frame.seq,
-                                      "t_ns": frame.t_ns, "device_t_ns": frame.device_t_ns,
-                                      "dropped_before": dropped})
         trial.video.write(frame.image, index, frame.t_ns)
-        kps = self.detector.detect(frame)
+        row = {"trial_id": tid, "frame_index": index, "seq": frame.seq, "t_ns": frame.t_ns,
+               "device_t_ns": frame.device_t_ns, "dropped_before": dropped}
+        try:
+            kps = self.detector.detect(frame)
+            row.update(hand=kps.hand, hand_score=kps.hand_score)
+        finally:  # a frame whose detection failed is still recorded
+            self.writer.insert("frames", row)
         self.writer.insert_many("keypoints", [
             {"trial_id": tid, "frame_index": index, "name": canonical_name(k.name),
              "u_px": k.u_px, "v_px": k.v_px, "confidence": k.confidence, "radius_px": k.radius_px}

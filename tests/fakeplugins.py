@@ -10,8 +10,8 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import (Event, Frame, Keypoint2D, Keypoints2D, Point3D, Points3D,
-                              SourceEnded, SourceHealth, TrackerSample)
+from edge_agent.types import (Event, Frame, Keypoint2D, Keypoints2D, PluginError, Point3D,
+                              Points3D, SourceEnded, SourceHealth, TrackerSample)
 
 
 def min_jerk(t, t0, duration, distance):
@@ -88,9 +88,17 @@ class ScriptedSource:
 
 
 class TruthDetector:
+    """Reports the scripted points (and the right hand); fails from frame `fail_after` + 1 on."""
+
+    def __init__(self, fail_after=0):
+        self.fail_after, self.n = fail_after, 0
+
     def detect(self, frame):
+        self.n += 1
+        if self.fail_after and self.n > self.fail_after:
+            raise PluginError("truth: scripted detector failure")
         pts = {n: Keypoint2D(n, float(p[0]), float(p[1])) for n, p in frame.truth["points_mm"].items()}
-        return Keypoints2D(frame.t_ns, frame.seq, pts)
+        return Keypoints2D(frame.t_ns, frame.seq, pts, hand="right", hand_score=1.0)
 
 
 class TruthEstimator:
@@ -155,8 +163,10 @@ def register_sources(register):
 
 @hookimpl
 def register_detectors(register):
-    register("truth", lambda o, c: TruthDetector(), provides={"markers", "landmarks21"},
-             options={"mode": Option(str, "exact", choices=("exact", "rough"))})
+    register("truth", lambda o, c: TruthDetector(o["fail_after_frames"]),
+             provides={"markers", "landmarks21"},
+             options={"mode": Option(str, "exact", choices=("exact", "rough")),
+                      "fail_after_frames": Option(int, 0)})
 
 
 @hookimpl

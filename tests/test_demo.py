@@ -32,6 +32,8 @@ def test_demo_stores_five_complete_trials_matching_truth(demo_run):
             assert got == pytest.approx(want, rel=0.05), (t["index"], name, got, want)
     con = sqlite3.connect(workdir / "edge-agent.db")
     assert con.execute("select count(*) from trials where status = 'complete'").fetchone()[0] == 5
+    # markers say nothing about which hand they are on
+    assert con.execute("select count(*) from frames where hand is not null").fetchone()[0] == 0
     assert con.execute("pragma integrity_check").fetchone()[0] == "ok"
 
 
@@ -64,6 +66,11 @@ def test_demo_runs_with_the_learned_detector_on_the_photo_clip(tmp_path):
     con = sqlite3.connect(tmp_path / "edge-agent.db")
     names = {r[0] for r in con.execute("select distinct name from keypoints")}
     assert {"wrist", "thumb_tip", "index_tip", "pinky_tip"} <= names
+    # the photo's hand is a left hand (MediaPipe's fixture says "Right", mirrored)
+    hands = con.execute("select hand, min(hand_score), count(*) from frames "
+                        "where hand is not null group by hand").fetchall()
+    assert [h[0] for h in hands] == ["left"] and hands[0][1] > 0.5
+    assert hands[0][2] > 0.9 * trial["n_frames"]
 
 
 def test_demo_rejects_an_unknown_detector(tmp_path):

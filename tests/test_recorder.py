@@ -12,6 +12,7 @@ from edge_agent import kinematics as kin
 from edge_agent import config as config_mod
 from edge_agent.recorder import Recorder
 from edge_agent.store import Store
+from edge_agent.types import PluginError
 
 
 def dense_truth_metrics(go_s):
@@ -25,12 +26,12 @@ def dense_truth_metrics(go_s):
 
 
 def make_config(tmp_path, host, *, go_s, n_frames, trials=None, drop=(), duration=2.5,
-                pre_roll=0.3, start_ns, triggers=(), trackers=()):
+                pre_roll=0.3, start_ns, triggers=(), trackers=(), detector=None):
     raw = {
         "store": {"path": str(tmp_path / "rec.db")},
         "source": {"plugin": "scripted", "fps": 100.0, "n_frames": n_frames, "start_ns": start_ns,
                    "drop_seqs": list(drop), "go_s": list(go_s)},
-        "detector": {"plugin": "truth"},
+        "detector": detector or {"plugin": "truth"},
         "estimator": {"plugin": "truth"},
         "session": {"subject": "T1", "trial_duration_s": duration, "pre_roll_s": pre_roll},
         "trigger": list(triggers), "tracker": list(trackers),
@@ -110,6 +111,20 @@ def test_stop_request_ends_the_current_trial_cleanly(tmp_path, host):
         assert t["end_reason"] == "stop requested"
         assert t["end_t_ns"] - t["go_t_ns"] < 2e9
         assert [e["kind"] for e in store.events(t["id"])] == ["go", "stop"]
+
+
+def test_frames_keep_the_hand_and_a_failing_detector_loses_no_frame(tmp_path, host):
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=250, start_ns=start,
+                      detector={"plugin": "truth", "fail_after_frames": 40})
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    with pytest.raises(PluginError, match="scripted detector failure"):
+        rec.run()
+    with Store(cfg.store_path) as store:
+        frames = store.frames(store.trials(rec.session.id)[0]["id"])
+    assert len(frames) == 41  # the 40 detected and the one the detector failed on
+    assert {(f["hand"], f["hand_score"]) for f in frames[:40]} == {("right", 1.0)}
+    assert (frames[40]["hand"], frames[40]["hand_score"]) == (None, None)
 
 
 def test_unfinished_trials_become_incomplete_on_next_start(tmp_path, host):

@@ -127,3 +127,12 @@ def m005_runtime_details(db: sqlite_utils.Database) -> None:
     trials.add_column("kinematics_json", str)
     trials.add_column("source_health_json", str)
     trials.add_column("end_reason", str)
+
+
+@migration
+def m006_frame_hand(db: sqlite_utils.Database) -> None:
+    """Which of the subject's hands a learned detector found in each frame, and how sure it was
+    (NULL for detectors that do not tell hands apart)."""
+    frames = db["frames"]
+    frames.add_column("hand", str)
+    frames.add_column("hand_score", float)

@@ -148,8 +148,8 @@ class Store:
 
     def frames(self, trial_id: int) -> list[dict[str, Any]]:
         return list(self.db.query(
-            "select frame_index, seq, t_ns, device_t_ns, dropped_before from frames "
-            "where trial_id = ? order by frame_index", [trial_id]))
+            "select frame_index, seq, t_ns, device_t_ns, dropped_before, hand, hand_score "
+            "from frames where trial_id = ? order by frame_index", [trial_id]))
 
 
 class Writer:
