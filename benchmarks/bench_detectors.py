@@ -8,12 +8,15 @@ once per round, in turn) so that load from other processes spreads over all of t
 Each frame is rendered just before it is timed, as a source hands over a frame it has just
 decoded or converted (and the recorder has just encoded it to the trial video): a clip of
 pre-rendered frames (55 MB at 60 frames) would make every detector read its frame from main
-memory instead, which no live pipeline does. `--cold-frames` times that case instead.
+memory instead, which a live pipeline does only for the few buffered pre-roll frames at a
+trial's start. `--cold-frames` times that case instead.
 
 Each row is compared with MediaPipe's own time on the same frames: `onnx-hands` against
 `mediapipe-hands` with the same model and mode, `color-markers` against MediaPipe lite in
 tracking mode. Without mediapipe installed, the ratios are to `onnx-hands` lite with palm
-detection on every frame, and the output says so.
+detection on every frame, and the output says so. A last row runs the lite landmark model
+bare (no crop, no geometry), so the share of a detector's time that is the model itself, on
+the host as fast as it is during this run, shows beside it.
 
     python benchmarks/bench_detectors.py
     python benchmarks/bench_detectors.py --rounds 10 --threads 1,2 --json
