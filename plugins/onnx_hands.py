@@ -239,10 +239,10 @@ class _Crop:
         self.tensor = np.empty((1, 3, size, size), np.float32)
 
     def __call__(self, image: np.ndarray, roi: geo.Roi) -> np.ndarray:
-        cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
-                       dst=self.patch, flags=cv2.INTER_LINEAR, borderMode=self.border,
-                       borderValue=(0, 0, 0))
-        np.copyto(self.tensor[0], self.patch.transpose(2, 0, 1))
+        patch = cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
+                               dst=self.patch, flags=cv2.INTER_LINEAR, borderMode=self.border,
+                               borderValue=(0, 0, 0))
+        np.copyto(self.tensor[0], patch.transpose(2, 0, 1))
         return self.tensor
 
 
