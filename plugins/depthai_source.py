@@ -20,7 +20,6 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
-import threading
 import time
 from datetime import timedelta
 from typing import Any, Callable, Protocol
@@ -28,6 +27,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from edge_agent.hookspecs import hookimpl
+from edge_agent.deadline import OpenTimeout, open_within
 from edge_agent.plugins import Option
 from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import (ClockPair, DeviceLost, Frame, PluginContext, PluginError,
@@ -199,33 +199,15 @@ class DepthAISource:
     def _start_within_deadline(self, pipe: OakPipeline) -> None:
         """Start `pipe`, turning "no device" and a hang into one PluginError that lists devices."""
         want = self.opts["device"] or "any OAK device"
-        outcome: dict[str, BaseException | None] = {}
-        abandoned = threading.Event()
-
-        def run() -> None:
-            try:
-                pipe.start()
-                outcome["error"] = None
-            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
-                outcome["error"] = exc
-            if abandoned.is_set() or outcome["error"] is not None:
-                # Failed half way (device open, pipeline refused), or came up after we gave
-                # up on it: either way the device must be released for the next attempt.
-                try:
-                    pipe.stop()
-                except Exception as exc:  # noqa: BLE001 - nothing more to release
-                    log.debug("depthai stop after a failed start: %s", exc)
-
-        worker = threading.Thread(target=run, name="depthai-open", daemon=True)
-        worker.start()
-        worker.join(self.opts["open_timeout_s"])
-        if worker.is_alive():
-            abandoned.set()
+        try:
+            open_within(pipe.start, self.opts["open_timeout_s"], release=pipe.stop,
+                        name="depthai-open")
+        except OpenTimeout:
             raise PluginError(f"depthai: {want} did not start within "
-                              f"{self.opts['open_timeout_s']:g} s; {self._devices_text(pipe)}")
-        error = outcome["error"]
-        if error is not None:
-            raise PluginError(f"depthai: cannot open {want}: {error}; "
+                              f"{self.opts['open_timeout_s']:g} s; {self._devices_text(pipe)}") \
+                from None
+        except Exception as exc:  # noqa: BLE001 - whatever depthai raised, with the devices
+            raise PluginError(f"depthai: cannot open {want}: {exc}; "
                               f"{self._devices_text(pipe)}") from None
 
     @staticmethod

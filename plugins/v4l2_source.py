@@ -28,6 +28,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from edge_agent.hookspecs import hookimpl
+from edge_agent.deadline import OpenTimeout, open_within
 from edge_agent.plugins import Option
 from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import (ClockPair, DeviceLost, Frame, PluginContext, PluginError,
@@ -386,26 +387,16 @@ class V4L2Source:
         self._thread.start()
 
     def _open_within_deadline(self, backend: CaptureBackend, cfg: CaptureConfig) -> Negotiated:
-        outcome: dict[str, Any] = {}
-
-        def run() -> None:
-            try:
-                outcome["ok"] = backend.open(cfg)
-            except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
-                outcome["error"] = exc
-
-        worker = threading.Thread(target=run, name="v4l2-open", daemon=True)
-        worker.start()
-        worker.join(self.opts["open_timeout_s"])
-        if worker.is_alive():
+        try:
+            return open_within(lambda: backend.open(cfg), self.opts["open_timeout_s"],
+                               release=backend.close, name="v4l2-open")
+        except OpenTimeout:
             raise PluginError(f"v4l2: {cfg.device} did not open within "
-                              f"{self.opts['open_timeout_s']:g} s")
-        if "error" in outcome:
-            error = outcome["error"]
-            if isinstance(error, PluginError):
-                raise error
-            raise PluginError(f"v4l2: cannot open {cfg.device}: {error}") from None
-        return outcome["ok"]
+                              f"{self.opts['open_timeout_s']:g} s") from None
+        except PluginError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever the backend raised, said once
+            raise PluginError(f"v4l2: cannot open {cfg.device}: {exc}") from None
 
     def close(self) -> None:
         thread, self._thread = self._thread, None

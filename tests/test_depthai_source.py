@@ -5,6 +5,7 @@ quietly drift from depthai's semantics; `hil` tests run the real device on a cli
 from __future__ import annotations
 
 import os
+import threading
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -194,10 +195,15 @@ def test_no_device_is_a_clear_error_within_15_s(monkeypatch):
     assert os.environ["DEPTHAI_SEARCH_TIMEOUT"] == "500"
 
 
-def test_open_that_hangs_is_cut_off():
+def test_open_that_hangs_is_cut_off_and_released_when_it_comes_up():
+    stopped = threading.Event()
+
     class Hangs(FakeOakPipeline):
         def start(self):
-            time.sleep(3)
+            time.sleep(1.0)
+
+        def stop(self):
+            stopped.set()
 
     device = ScenarioDevice(Scenario())
     ctx = PluginContext(config_dir=Path("."), data_dir=Path("."))
@@ -205,7 +211,8 @@ def test_open_that_hangs_is_cut_off():
     t0 = time.monotonic()
     with pytest.raises(PluginError, match="did not start within 0.3 s"):
         src.open()
-    assert time.monotonic() - t0 < 2
+    assert time.monotonic() - t0 < 1.0 and not stopped.is_set()
+    assert stopped.wait(3.0)  # the device came up after all: it is not left claimed
 
 
 def test_read_before_open_is_an_error():

@@ -6,6 +6,7 @@ real device path runs under `-m hil` on a clinic box."""
 from __future__ import annotations
 
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -361,3 +362,23 @@ def test_hil_real_webcam_negotiates_and_stamps_on_the_monotonic_clock():
         # the driver stamps capture, at most a couple of frame periods before our read
         assert 0 <= f.t_ns - f.device_t_ns < 2.5 * period_ns
     assert src.health().fps == pytest.approx(float(fps), rel=0.1)
+
+
+def test_a_camera_that_opens_after_the_timeout_is_released():
+    released = threading.Event()
+
+    class Slow(vs.FakeBackend):
+        def open(self, cfg):
+            time.sleep(0.6)
+            return super().open(cfg)
+
+        def close(self):
+            released.set()
+            super().close()
+
+    src = vs.V4L2Source(_opts(open_timeout_s=0.1), _ctx(), lambda: Slow(ScenarioDevice(Scenario())),
+                        resolve=lambda d: ("/dev/video7", None), blocking=True)
+    with pytest.raises(PluginError, match="did not open within 0.1 s"):
+        src.open()
+    assert not released.is_set()
+    assert released.wait(3.0)  # the late capture handle is closed, so the device is free again
