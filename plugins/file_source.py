@@ -26,6 +26,7 @@ import cv2
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
+from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import Frame, PluginContext, PluginError, SourceEnded, SourceHealth
 
 log = logging.getLogger(__name__)
@@ -86,6 +87,7 @@ class FileSource:
         self._first_file_ns: int | None = None
         self._last_ns: int | None = None
         self._fps = 0.0
+        self._arrivals = ArrivalMeter()
         self._reset_position()
 
     def _reset_position(self) -> None:
@@ -94,6 +96,10 @@ class FileSource:
         self._container_times = True
 
     def open(self) -> None:
+        self._open_capture()
+        self._arrivals.restart()
+
+    def _open_capture(self) -> None:
         self.close()
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
@@ -105,7 +111,7 @@ class FileSource:
 
     def read(self, timeout_s: float) -> Frame | None:
         if not self.realtime:
-            return self._read_next()
+            return self._arrived(self._read_next())
         if self._pending is None:
             self._pending = self._read_next()
             if self._replay_origin is None:
@@ -120,6 +126,10 @@ class FileSource:
             time.sleep(wait_s)
         frame, self._pending = self._pending, None
         frame.device_t_ns, frame.t_ns = frame.t_ns, due_ns
+        return self._arrived(frame)
+
+    def _arrived(self, frame: Frame) -> Frame:
+        self._arrivals.arrived(frame.t_ns)
         return frame
 
     def _read_next(self) -> Frame:
@@ -132,7 +142,7 @@ class FileSource:
             if not self.loop or self._index == 0:
                 raise SourceEnded(f"end of {self.path}")
             self._offset_ns = self._last_ns - self._first_file_ns + self._frame_interval_ns()
-            self.open()
+            self._open_capture()  # a loop goes on with the same stream: the meter keeps its stamps
             ok, image = self._cap.read()
             if not ok:
                 raise SourceEnded(f"end of {self.path}")
@@ -159,7 +169,7 @@ class FileSource:
             self._cap = None
 
     def health(self) -> SourceHealth:
-        return SourceHealth(fps=self._fps, n_frames=self._seq, n_dropped=0, last_frame_age_s=None)
+        return self._arrivals.health(self._seq, 0)
 
     def info(self) -> dict[str, Any]:
         width = height = count = None

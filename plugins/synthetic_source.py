@@ -19,6 +19,7 @@ from typing import Any
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
+from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import ClockPair, Frame, PluginContext, PluginError, SourceEnded, SourceHealth
 from hil_mocks.synthetic_scene import Scenario
 
@@ -61,8 +62,7 @@ class SyntheticSource:
         self._next = 0
         self._ready: tuple[int, Frame] | None = None
         self._n_frames = self._n_dropped = 0
-        self._last_ns: int | None = None
-        self._first_ns: int | None = None
+        self._arrivals = ArrivalMeter()
 
     # -- the Source protocol -----------------------------------------------------------------
 
@@ -70,6 +70,7 @@ class SyntheticSource:
         """Scene t=0 is now (or `start_ns`); the first frame is rendered here, building the
         renderer's caches, so that it is not late."""
         self._next, self._ready = 0, None
+        self._arrivals.restart()
         if self.realtime:
             self._ready = (self._take_next(), self._render(0))
         self.start_ns = self._start_option or time.monotonic_ns()
@@ -110,12 +111,7 @@ class SyntheticSource:
         return [self.start_ns + int(round(g * 1e9)) for g in self.scenario.go_times_s]
 
     def health(self) -> SourceHealth:
-        fps = 0.0
-        if self._n_frames > 1 and self._last_ns and self._first_ns and self._last_ns > self._first_ns:
-            fps = (self._n_frames - 1) * 1e9 / (self._last_ns - self._first_ns)
-        age = None if self._last_ns is None else (time.monotonic_ns() - self._last_ns) / 1e9
-        return SourceHealth(fps=fps, n_frames=self._n_frames, n_dropped=self._n_dropped,
-                            last_frame_age_s=age)
+        return self._arrivals.health(self._n_frames, self._n_dropped)
 
     def info(self) -> dict[str, Any]:
         return {"plugin": "synthetic", "width": self.width, "height": self.height, "fps": self.fps,
@@ -144,9 +140,7 @@ class SyntheticSource:
 
     def _hand_out(self, frame: Frame, t_ns: int) -> Frame:
         frame.t_ns = t_ns
-        if self._first_ns is None:
-            self._first_ns = t_ns
-        self._last_ns = t_ns
+        self._arrivals.arrived(t_ns)
         self._n_frames += 1
         if frame.seq % max(1, int(round(self.fps))) == 0:  # one raw pair a second is plenty
             self._ctx.emit_clock_pair(ClockPair(clock="synthetic", device_t=float(frame.device_t_ns),

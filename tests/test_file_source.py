@@ -57,8 +57,13 @@ def test_host_timestamps_from_the_csv_beside_the_video(provider, tmp_path, video
     stamps = [10_000_000_000 + i * 16_000_000 + (5_000_000 if i == 4 else 0) for i in range(N_FRAMES)]
     rows = "".join(f"{i},{t}\n" for i, t in enumerate(stamps))
     (tmp_path / csv_name).write_text("frame,t_ns\n" + rows)
-    frames = read_all(open_source(provider, tmp_path))
+    src = open_source(provider, tmp_path)
+    assert src.health().fps == 0 and src.health().last_frame_age_s is None  # nothing arrived yet
+    frames = read_all(src)
     assert [f.t_ns for f in frames] == stamps
+    health = src.health()  # the rate of the stamps handed out, not the container's nominal 30
+    assert health.fps == pytest.approx((N_FRAMES - 1) * 1e9 / (stamps[-1] - stamps[0]))
+    assert health.n_frames == N_FRAMES and health.last_frame_age_s is not None
     assert frames[1].device_t_ns == pytest.approx(1e9 / FPS, abs=1e3)  # container time, raw
 
 

@@ -167,7 +167,10 @@ def test_source_free_running_timestamps_truth_and_end(provider):
     assert np.allclose(f.truth["points_mm"]["wrist"], want["wrist"])
     assert f.image.shape == (64, 96, 3)
     assert src.go_times_ns() == [5_500_000_000]
-    assert src.health().n_frames == len(frames) and src.health().n_dropped == 0
+    health = src.health()
+    assert health.n_frames == len(frames) and health.n_dropped == 0
+    assert health.fps == pytest.approx(30)  # from the stamps, as every source's ArrivalMeter
+    assert health.last_frame_age_s is not None and 0 <= health.last_frame_age_s < 5
     assert src.info()["fps"] == 30
 
 
