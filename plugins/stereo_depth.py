@@ -12,9 +12,7 @@ too), otherwise from the frame itself (`Frame.intrinsics`, the OAK's factory cal
 
 from __future__ import annotations
 
-import json
 import logging
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +22,9 @@ from edge_agent.plugins import Option
 from edge_agent.types import (Frame, Keypoints2D, PluginContext, PluginError, Point3D, Points3D,
                               canonical_name)
 
+from . import pnp_common
+
+NAME = "stereo-depth"
 log = logging.getLogger(__name__)
 
 #: Below this share of valid window pixels near the median, the window straddles a depth edge
@@ -87,36 +88,22 @@ class Intrinsics:
         return (u_px - cx - s * y) / fx, y
 
 
-def load_calibration(path: Path) -> Intrinsics:
-    """Read K, dist and image_size from a camera calibration JSON, naming what is wrong."""
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise PluginError(f"stereo-depth: cannot read calibration {path}: "
-                          f"{exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise PluginError(f"stereo-depth: {path} is not valid JSON: {exc}") from None
-    try:
-        K = np.array(doc["K"], dtype=float)
-        w, h = (int(x) for x in doc["image_size"])
-        dist = np.array(doc.get("dist", []), dtype=float).ravel()
-    except (KeyError, TypeError, ValueError) as exc:
-        raise PluginError(f"stereo-depth: {path}: needs K (3x3), image_size [w, h] and dist "
-                          f"({type(exc).__name__}: {exc})") from None
-    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0 or w <= 0 or h <= 0:
-        raise PluginError(f"stereo-depth: {path}: K must be 3x3 with positive focal lengths "
-                          "and image_size positive")
-    if dist.size not in (0, 4, 5, 8, 12, 14):
-        raise PluginError(f"stereo-depth: {path}: dist has {dist.size} terms; OpenCV takes "
-                          "4, 5, 8, 12 or 14")
-    return Intrinsics(K, dist if dist.size else None, (w, h))
+def load_calibration(option: str, ctx: PluginContext) -> Intrinsics | None:
+    """The `calibration` option's camera (None when empty), read by the loader the PnP
+    estimators use; stereo-depth also needs the size it was made at, to rescale K."""
+    camera = pnp_common.load_calibration(option, ctx, NAME)
+    if camera is None:
+        return None
+    if camera.image_size is None:
+        raise PluginError(f"{NAME}: calibration {ctx.resolve(option)} has no image_size "
+                          "[width, height], needed to rescale K to the frames")
+    return Intrinsics(camera.K, camera.dist, camera.image_size)
 
 
 class StereoDepthEstimator:
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         self.opts = options
-        self._calibration = (load_calibration(ctx.resolve(options["calibration"]))
-                             if options["calibration"] else None)
+        self._calibration = load_calibration(options["calibration"], ctx)
         self._scaled: Intrinsics | None = None
         self._warned_no_depth = False
 

@@ -145,15 +145,26 @@ def test_calibration_distortion_is_undone(tmp_path):
 
 @pytest.mark.parametrize("content, message", [
     ("{not json", "is not valid JSON"),
-    (json.dumps({"K": [[1, 0], [0, 1]], "image_size": [640, 480]}), "K must be 3x3"),
-    (json.dumps({"image_size": [640, 480]}), "needs K"),
-    (json.dumps({"K": K.tolist(), "image_size": [640, 480], "dist": [1, 2, 3]}), "dist has 3"),
+    (json.dumps({"K": [[1, 0], [0, 1]], "image_size": [640, 480]}), "K must be a 3×3 matrix"),
+    (json.dumps({"K": [[500, 0, 319.5], [0, float("nan"), 239.5], [0, 0, 1]],
+                 "image_size": [640, 480]}), "K must be a 3×3 matrix"),
+    (json.dumps({"image_size": [640, 480]}), "has no K"),
+    (json.dumps({"K": K.tolist()}), "has no image_size"),
+    (json.dumps({"K": K.tolist(), "image_size": [640, 480], "dist": [1, 2, 3]}),
+     "dist must hold 4, 5, 8, 12 or 14"),
+    (json.dumps({"K": K.tolist(), "image_size": [640, 480], "dist": [0, 0, 0, 0, float("inf")]}),
+     "finite"),
 ])
 def test_bad_calibration_files_are_named(tmp_path, content, message):
     (tmp_path / "cal.json").write_text(content)
     with pytest.raises(PluginError, match=message) as err:
         _est(tmp_path, calibration="cal.json")
     assert "cal.json" in str(err.value)
+
+
+def test_a_missing_calibration_file_says_how_to_make_one(tmp_path):
+    with pytest.raises(PluginError, match="edge-agent calibrate"):
+        _est(tmp_path, calibration="camera.json")
 
 
 def test_calibration_of_another_aspect_ratio_is_refused(tmp_path):
