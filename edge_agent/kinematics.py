@@ -13,7 +13,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
 
 
 @dataclass(frozen=True)
@@ -75,6 +74,10 @@ def resample(t_s: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float)
 
 def lowpass(x: np.ndarray, fs_hz: float, cutoff_hz: float, order: int) -> np.ndarray:
     """Zero-phase Butterworth low-pass of each finite run of (N, D) `x`."""
+    # Imported here: scipy.signal takes about a second to import, which every CLI command
+    # (they all load the config, hence this module) would otherwise pay at start-up.
+    from scipy.signal import butter, sosfiltfilt
+
     out = np.array(x, dtype=float)
     if cutoff_hz <= 0 or cutoff_hz >= fs_hz / 2:
         return out

@@ -131,6 +131,7 @@ class Recorder:
             self.video_dir = self.workdir / "videos" / f"session-{self.session.id}"
             self.video_dir.mkdir(parents=True, exist_ok=True)
             self._open_devices(ctx)
+            import scipy.signal  # noqa: F401 - the metrics' filter, loaded before a trial ends
             self._hook("session_started", session=self.session, config=cfg.snapshot())
             self._start_capture()
             self._on_ready()
