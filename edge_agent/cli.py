@@ -70,8 +70,16 @@ def emit_json(doc: Any) -> None:
               type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
 def cli(log_level: str) -> None:
     """Headless recording agent for Reach-to-Grasp workstations."""
-    logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
+    logging.basicConfig(stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(log_level.upper())
+
+
+def apply_config_log_level(level: str) -> None:
+    """A config's `[log] level` holds unless `--log-level` was given on the command line."""
+    root = click.get_current_context().find_root()
+    if root.get_parameter_source("log_level") is click.core.ParameterSource.DEFAULT:
+        logging.getLogger().setLevel(level)
 
 
 @cli.command()

@@ -12,7 +12,7 @@ import numpy as np
 
 from . import config as config_mod
 from . import kinematics as kin
-from .cli import cli, emit_json, fail_runtime, fail_usage, get_host
+from .cli import apply_config_log_level, cli, emit_json, fail_runtime, fail_usage, get_host
 from .config import Config, ConfigError
 from .export import session_export
 from .plugins import PluginUnavailable
@@ -24,9 +24,11 @@ from .types import CLINICAL_POINTS, PluginContext, PluginError, SourceEnded, can
 
 def _load_config(path: Path) -> Config:
     try:
-        return config_mod.load(path, get_host())
+        cfg = config_mod.load(path, get_host())
     except ConfigError as exc:
         fail_usage(str(exc))
+    apply_config_log_level(cfg.log_level)
+    return cfg
 
 
 def run_recorder(recorder: Recorder) -> list[TrialResult]:

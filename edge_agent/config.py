@@ -64,6 +64,7 @@ class Config:
 
 _TABLES = {"store", "source", "detector", "estimator", "kinematics", "session", "kiosk",
            "log", "trigger", "tracker"}
+DEFAULT_STORE = "edge-agent.db"
 _DEFAULT_PLUGINS = {"source": "synthetic", "detector": "color-markers", "estimator": "marker-depth"}
 
 
@@ -93,8 +94,8 @@ def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
                           f"(known: {', '.join(sorted(_TABLES))})")
 
     store = _table(raw, "store", where)
-    _check_keys(store, {"path": Option(str, "edge-agent.db")}, "store", where)
-    store_path = Path(store.get("path", "edge-agent.db")).expanduser()
+    _check_keys(store, {"path": Option(str, DEFAULT_STORE)}, "store", where)
+    store_path = Path(store.get("path", DEFAULT_STORE)).expanduser()
     if not store_path.is_absolute():
         store_path = base_dir / store_path
 
@@ -108,9 +109,7 @@ def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
     kin_raw = _table(raw, "kinematics", where)
     _check_keys(kin_raw, _dataclass_options(KinematicsParams), "kinematics", where)
     session_raw = _table(raw, "session", where)
-    session_opts = _dataclass_options(SessionSettings)
-    session_opts["trials"] = Option(int, None)
-    _check_keys(session_raw, session_opts, "session", where)
+    _check_keys(session_raw, _dataclass_options(SessionSettings), "session", where)
     session = SessionSettings(**session_raw)
     for key in ("trial_duration_s", "pre_roll_s"):
         if getattr(session, key) < 0 or (key == "trial_duration_s" and session.trial_duration_s == 0):
@@ -118,12 +117,10 @@ def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
     if session.trials is not None and session.trials < 1:
         raise ConfigError(f"{where}: [session] trials must be at least 1")
     kiosk_raw = _table(raw, "kiosk", where)
-    kiosk_opts = _dataclass_options(KioskSettings)
-    kiosk_opts["token"] = Option(str, None)
-    _check_keys(kiosk_raw, kiosk_opts, "kiosk", where)
+    _check_keys(kiosk_raw, _dataclass_options(KioskSettings), "kiosk", where)
     log_raw = _table(raw, "log", where)
-    _check_keys(log_raw, {"level": Option(str, "INFO")}, "log", where)
-    level = log_raw.get("level", "INFO").upper()
+    _check_keys(log_raw, {"level": Option(str, Config.log_level)}, "log", where)
+    level = log_raw.get("level", Config.log_level).upper()
     if level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
         raise ConfigError(f"{where}: [log] level must be DEBUG, INFO, WARNING or ERROR")
 

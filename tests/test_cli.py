@@ -134,3 +134,24 @@ def test_record_without_a_camera_is_exit_1_within_15_s(tmp_path, source):
     assert time.monotonic() - t0 < 15
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert res.stderr.strip().splitlines()[-1].startswith("edge-agent: error: source ")
+
+
+@pytest.mark.parametrize("flags, level", [([], "ERROR"), (["--log-level", "DEBUG"], "DEBUG")])
+def test_the_config_log_level_holds_unless_the_command_line_sets_one(tmp_path, flags, level):
+    import logging
+
+    (tmp_path / "cam.json").write_text(json.dumps({"image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
+                                                    "dist": [0, 0, 0, 0, 0]}))
+    cfg = tmp_path / "agent.toml"
+    cfg.write_text('[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
+                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
+                   '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n'
+                   '[log]\nlevel = "ERROR"\n')
+    root = logging.getLogger()
+    before = root.level
+    try:
+        res = CliRunner().invoke(cli, [*flags, "record", "--config", str(cfg)])
+        assert res.exit_code == 1  # the port is missing: the config was read, then it failed
+        assert logging.getLevelName(root.level) == level
+    finally:
+        root.setLevel(before)
