@@ -74,18 +74,18 @@ class Intrinsics:
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Intrinsics(K, self.dist, (width, height))
 
-    def normalized(self, u_px: float, v_px: float) -> tuple[float, float]:
-        """The ray through pixel (u, v) as (x/z, y/z), undistorted when distortion is known."""
-        if self.dist is not None:
+    def normalized(self, uv_px: np.ndarray) -> np.ndarray:
+        """The rays through the N pixels (u, v) of `uv_px` (N x 2) as N rows (x/z, y/z),
+        undistorted when distortion is known: one OpenCV call for all of them."""
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        if self.dist is not None and len(uv):
             import cv2
 
-            pt = cv2.undistortPoints(np.array([[[u_px, v_px]]], dtype=np.float64), self.K,
-                                     self.dist)
-            return float(pt[0, 0, 0]), float(pt[0, 0, 1])
+            return cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
         fx, s, cx = self.K[0]
         fy, cy = self.K[1, 1], self.K[1, 2]
-        y = (v_px - cy) / fy
-        return (u_px - cx - s * y) / fx, y
+        y = (uv[:, 1] - cy) / fy
+        return np.stack([(uv[:, 0] - cx - s * y) / fx, y], axis=1)
 
 
 def load_calibration(option: str, ctx: PluginContext) -> Intrinsics | None:
@@ -130,14 +130,17 @@ class StereoDepthEstimator:
         intr = self._intrinsics(frame)
         img_h, img_w = frame.image.shape[:2]
         sx, sy = depth.shape[1] / img_w, depth.shape[0] / img_h
+        kept = []  # (name, keypoint, depth mm, quality) of the points with a depth
         for name, kp in keypoints.points.items():
             ud = (kp.u_px + 0.5) * sx - 0.5
             vd = (kp.v_px + 0.5) * sy - 0.5
             sample = self.window_depth(depth, ud, vd)
-            if sample is None:
-                continue
-            z_mm, quality = sample
-            x, y = intr.normalized(kp.u_px, kp.v_px)
+            if sample is not None:
+                kept.append((name, kp, *sample))
+        if not kept:
+            return out
+        rays = intr.normalized(np.array([(kp.u_px, kp.v_px) for _, kp, _, _ in kept]))
+        for (name, kp, z_mm, quality), (x, y) in zip(kept, rays):
             key = canonical_name(name)
             out.points[key] = Point3D(key, float(x * z_mm), float(y * z_mm), z_mm,
                                       quality=quality * float(kp.confidence))

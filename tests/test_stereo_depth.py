@@ -135,12 +135,16 @@ def test_calibration_distortion_is_undone(tmp_path):
     dist = np.array([-0.25, 0.08, 0.001, -0.0005, 0.0])
     _write_cal(tmp_path, K, (640, 480), dist)
     est = _est(tmp_path, calibration=str(tmp_path / "camera.json"))
-    X = np.array([[120.0, -80.0, 750.0]])
+    X = np.array([[120.0, -80.0, 750.0], [-200.0, 150.0, 750.0], [10.0, 20.0, 750.0]])
     uv, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)
-    u, v = uv[0, 0]
     depth = np.full((480, 640), 750, np.uint16)
-    p = est.estimate(_kps(p=(u, v, 1.0)), _frame(depth)).points["p"]
-    np.testing.assert_allclose([p.x_mm, p.y_mm, p.z_mm], X[0], atol=0.05)
+    # a point off the depth map between them: the others are undistorted together, in order
+    kps = _kps(a=(*uv[0, 0], 1.0), off=(-50.0, -50.0, 1.0), b=(*uv[1, 0], 1.0), c=(*uv[2, 0], 1.0))
+    points = est.estimate(kps, _frame(depth)).points
+    assert list(points) == ["a", "b", "c"]
+    for name, want in zip("abc", X):
+        p = points[name]
+        np.testing.assert_allclose([p.x_mm, p.y_mm, p.z_mm], want, atol=0.05)
 
 
 @pytest.mark.parametrize("content, message", [
