@@ -225,7 +225,6 @@ class ScenarioDevice:
         self._next = 0
         self._failed_opens = 0
         self._absent = False  # the last open failed: the device stays unlisted until the next
-        self.connects = 0
 
     def present(self) -> bool:
         """Whether a device would be listed now (as `getAllAvailableDevices` would)."""
@@ -245,7 +244,6 @@ class ScenarioDevice:
                 raise NoDevice()
             index, self._failed_opens = self._next, 0
             self._next += 1
-            self.connects += 1
         t0 = None
         if self.scenario.host_t0_ns is None:
             t0 = time.monotonic_ns() + int(self.scenario.period_ns)
@@ -307,9 +305,9 @@ class FakeImgFrame:
     """The getters of `dai.ImgFrame` that the source calls, with the same return types."""
 
     def __init__(self, *, seq: int, t_ns: int, device_t_ns: int, data: np.ndarray,
-                 frame_type: str, K: np.ndarray | None = None) -> None:
+                 K: np.ndarray | None = None) -> None:
         self._seq, self._t, self._dev = seq, td_from_ns(t_ns), td_from_ns(device_t_ns)
-        self._data, self._type, self._K = data, frame_type, K
+        self._data, self._K = data, K
 
     def getSequenceNum(self) -> int:  # noqa: N802
         return self._seq
@@ -326,15 +324,6 @@ class FakeImgFrame:
     def getFrame(self) -> np.ndarray:  # noqa: N802
         return self._data
 
-    def getWidth(self) -> int:  # noqa: N802
-        return self._data.shape[1]
-
-    def getHeight(self) -> int:  # noqa: N802
-        return self._data.shape[0]
-
-    def getType(self) -> str:  # noqa: N802
-        return self._type
-
     def getTransformation(self) -> FakeTransformation | None:  # noqa: N802
         return FakeTransformation(self._K) if self._K is not None else None
 
@@ -347,9 +336,6 @@ class FakeMessageGroup:
 
     def __getitem__(self, name: str) -> FakeImgFrame:
         return self._messages[name]
-
-    def getMessageNames(self) -> list[str]:  # noqa: N802
-        return list(self._messages)
 
     def getSequenceNum(self) -> int:  # noqa: N802
         return self._seq
@@ -365,7 +351,6 @@ class FakeMessageQueue:
         self._max, self._blocking = max_size, blocking
         self._cond = threading.Condition()
         self._closed = False
-        self.overflowed = 0
 
     def send(self, msg: Any) -> None:
         with self._cond:
@@ -375,7 +360,6 @@ class FakeMessageQueue:
                 raise FakeQueueClosed("MessageQueue was closed")
             if len(self._items) >= self._max:
                 self._items.popleft()
-                self.overflowed += 1
             self._items.append(msg)
             self._cond.notify_all()
 
@@ -407,19 +391,16 @@ class FakeMessageQueue:
             self._items.clear()
             self._cond.notify_all()
 
-    def isClosed(self) -> bool:  # noqa: N802
-        return self._closed
 
-
-def _wait_drained(size: Callable[[], int], delivered: Callable[[], int], n_sent: int,
-                  stop: threading.Event) -> bool:
-    """Block until the consumer took every sent frame, so an unplug loses none of them.
+def _wait_drained(size: Callable[[], int], stop: threading.Event) -> bool:
+    """Block until the consumer took every sent frame (the queue is empty: a get takes the
+    frame out), so an unplug loses none of them.
 
     A real unplug loses whatever was still queued; the emulation waits instead so that the
     frames a test expects are exactly the scenario's, independent of thread timing.
     """
     while not stop.is_set():
-        if delivered() >= n_sent and size() == 0:
+        if size() == 0:
             return True
         stop.wait(0.005)
     return False
@@ -461,25 +442,22 @@ class FakeOakPipeline:
         assert self.connection is not None and self.queue is not None
         sc, conn, q = self.scenario, self.connection, self.queue
         pacer = Pacer(sc, self._stop)
-        sent = 0
         try:
             for group_seq, f in enumerate(conn.frames):
                 if not pacer.wait(f):
                     return
                 color = FakeImgFrame(seq=f.seq, t_ns=f.t_ns, device_t_ns=f.device_t_ns,
-                                     data=_colour_data(sc, self.device.image(f)),
-                                     frame_type=sc.frame_type, K=sc.K)
+                                     data=_colour_data(sc, self.device.image(f)), K=sc.K)
                 msg: Any = color
                 if sc.depth:
                     depth = FakeImgFrame(seq=f.seq, t_ns=f.t_ns, device_t_ns=f.device_t_ns,
-                                         data=sc.depth_mm(f), frame_type="RAW16", K=sc.K)
+                                         data=sc.depth_mm(f), K=sc.K)
                     msg = FakeMessageGroup(group_seq, {"color": color, "depth": depth})
                 q.send(msg)
-                sent += 1
             self.finished.set()
             if conn.segment.end == "idle":
                 return
-            if _wait_drained(q.getSize, lambda: sent, sent, self._stop):
+            if _wait_drained(q.getSize, self._stop):
                 self._running = False
                 q.close()
         except FakeQueueClosed:
