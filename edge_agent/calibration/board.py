@@ -107,8 +107,11 @@ class Detector:
         ok, corners = cv2.findChessboardCornersSB(
             gray, size, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
         if not ok:
+            # FAST_CHECK: a frame without a board (most frames of a live session) is turned
+            # away in milliseconds instead of after the full quad search
             ok, corners = cv2.findChessboardCorners(
-                gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+                gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+                | cv2.CALIB_CB_FAST_CHECK)
             if not ok:
                 return None, "board not found"
             corners = cv2.cornerSubPix(
