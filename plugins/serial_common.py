@@ -22,16 +22,12 @@ from collections import Counter
 from typing import Any
 
 from edge_agent.plugins import Option
-from edge_agent.types import Event, PluginContext, PluginError
+from edge_agent.types import DeviceLost, Event, PluginContext, PluginError
 
 log = logging.getLogger(__name__)
 
 #: How long one read may block, so the thread notices `close()` promptly.
 READ_TIMEOUT_S = 0.05
-
-
-class DeviceLost(Exception):
-    """The port is open but the device no longer behaves: reconnect from scratch."""
 
 
 class ProtocolError(Exception):
