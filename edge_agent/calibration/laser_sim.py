@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from .laser import (I_EULER, I_FU, I_PLANES, I_T, PARAM_NAMES, LaserCalibrationError,
-                    LaserSamples, calibrate, laser_direction, make_vector, project, rot_zyx)
+                    LaserSamples, calibrate, laser_direction, make_vector, project,
+                    quat_to_matrix, rot_zyx)
 
 IMAGE_SIZE = (640, 480)
 #: The chapter's principal point, fixed for one plane; our image centre would be (319.5, 239.5)
@@ -67,14 +68,8 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    """A uniformly distributed rotation (normalised Gaussian quaternion)."""
+    return quat_to_matrix(rng.normal(size=4))
 
 
 def _backproject_to_plane(x: np.ndarray, uv: np.ndarray, a: np.ndarray) -> np.ndarray | None:
