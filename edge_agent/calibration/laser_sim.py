@@ -9,8 +9,9 @@ Parameters are the chapter's: fu = fv = 550, alpha_c = 0, (u0, v0) = (320, 240),
 The chapter does not say how the tool poses were drawn, so this is our choice, kept close to
 its advice ("the end-effector is close to the workspace"): per orientation a spot target drawn
 in the central part of the image, a beam direction within 40° of the plane normal, the pointer
-100-250 mm from the plane, and three translation directions at least 30° from the beam with
-steps of 20 mm; any pose whose spot leaves the image is drawn again.
+100-250 mm from the plane, and three translation directions at least 30° from the beam,
+heading towards the image centre, with steps of 50 mm (STEP_MM); any pose whose spot leaves
+the image is drawn again.
 """
 
 from __future__ import annotations
