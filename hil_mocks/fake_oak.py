@@ -406,20 +406,15 @@ def _wait_drained(size: Callable[[], int], stop: threading.Event) -> bool:
     return False
 
 
-class FakeOakPipeline:
-    """Pure-Python stand-in for the depthai adapter of the `depthai` source (same methods)."""
+class _EmulatedOak:
+    """What both OAK emulations share: the scripted device on its bus and how they report."""
 
-    kind = "fake"
-    closed_errors: tuple[type[BaseException], ...] = (FakeQueueClosed,)
+    kind = ""
 
-    def __init__(self, device: ScenarioDevice, *, queue_size: int = 8, blocking: bool = True):
+    def __init__(self, device: ScenarioDevice, *, queue_size: int, blocking: bool) -> None:
         self.device = device
         self.scenario = device.scenario
         self.queue_size, self.blocking = queue_size, blocking
-        self.queue: FakeMessageQueue | None = None
-        self._stop = threading.Event()
-        self._running = False
-        self._thread: threading.Thread | None = None
         self.connection: Connection | None = None
         self.finished = threading.Event()  # every frame of the connection has been sent
 
@@ -429,6 +424,24 @@ class FakeOakPipeline:
 
     def list_devices(self) -> list[str]:
         return [self.scenario.device_id] if self.device.present() else []
+
+    def info(self) -> dict[str, Any]:
+        return {"emulation": self.kind, "device_id": self.device_id,
+                "segment": self.connection.segment_index if self.connection else None}
+
+
+class FakeOakPipeline(_EmulatedOak):
+    """Pure-Python stand-in for the depthai adapter of the `depthai` source (same methods)."""
+
+    kind = "fake"
+    closed_errors: tuple[type[BaseException], ...] = (FakeQueueClosed,)
+
+    def __init__(self, device: ScenarioDevice, *, queue_size: int = 8, blocking: bool = True):
+        super().__init__(device, queue_size=queue_size, blocking=blocking)
+        self.queue: FakeMessageQueue | None = None
+        self._stop = threading.Event()
+        self._running = False
+        self._thread: threading.Thread | None = None
 
     def start(self) -> None:
         self.connection = self.device.connect()
@@ -480,10 +493,6 @@ class FakeOakPipeline:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
 
-    def info(self) -> dict[str, Any]:
-        return {"emulation": self.kind, "device_id": self.device_id,
-                "segment": self.connection.segment_index if self.connection else None}
-
 
 def _colour_data(sc: Scenario, img: np.ndarray) -> np.ndarray:
     """What `getCvFrame()` returns: BGR, after an NV12 round trip when the scenario sends NV12."""
@@ -498,7 +507,7 @@ def _colour_data(sc: Scenario, img: np.ndarray) -> np.ndarray:
 # -- real depthai, host only ---------------------------------------------------------------------
 
 
-class ReplayOakPipeline:
+class ReplayOakPipeline(_EmulatedOak):
     """The scenario through genuine depthai objects: `dai.Pipeline(False)`, a `ThreadedHostNode`
     emitting `dai.ImgFrame`s, a host-side `Sync` for colour+depth, a real `MessageQueue`.
 
@@ -511,23 +520,12 @@ class ReplayOakPipeline:
     def __init__(self, device: ScenarioDevice, *, queue_size: int = 8, blocking: bool = True):
         import depthai as dai
 
+        super().__init__(device, queue_size=queue_size, blocking=blocking)
         self._dai = dai
-        self.device = device
-        self.scenario = device.scenario
-        self.queue_size, self.blocking = queue_size, blocking
         self.closed_errors: tuple[type[BaseException], ...] = (dai.MessageQueue.QueueException,)
         self.queue: Any = None
         self.pipeline: Any = None
-        self.connection: Connection | None = None
         self._delivered = 0
-        self.finished = threading.Event()  # every frame of the connection has been sent
-
-    @property
-    def device_id(self) -> str:
-        return self.scenario.device_id
-
-    def list_devices(self) -> list[str]:
-        return [self.scenario.device_id] if self.device.present() else []
 
     def start(self) -> None:
         dai = self._dai
@@ -572,10 +570,6 @@ class ReplayOakPipeline:
         if self.pipeline is not None:
             self.pipeline.stop()
             self.pipeline.wait()
-
-    def info(self) -> dict[str, Any]:
-        return {"emulation": self.kind, "device_id": self.device_id,
-                "segment": self.connection.segment_index if self.connection else None}
 
 
 _EMITTER: dict[int, type] = {}
