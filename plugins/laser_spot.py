@@ -74,7 +74,10 @@ class LaserSpotDetector:
             if len(large):
                 clipped = cv2.dilate(np.isin(labels, large).astype(np.uint8), self.rim_kernel)
                 excess[clipped > 0] = 0.0
-        return cv2.morphologyEx(excess, cv2.MORPH_TOPHAT, self.tophat_kernel)
+        # excess holds whole numbers 0-255: the top-hat (min, max and a difference that cannot
+        # go negative) gives the same values in uint8 and runs about 3x faster than in float32
+        top = cv2.morphologyEx(excess.astype(np.uint8), cv2.MORPH_TOPHAT, self.tophat_kernel)
+        return top.astype(np.float32)
 
     def locate(self, image: np.ndarray) -> tuple[float, float, float, float] | None:
         """(u, v, confidence, radius) of the dot, or None."""
