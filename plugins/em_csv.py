@@ -85,8 +85,6 @@ class EmCsv:
 
     def _check_options(self) -> None:
         o = self.options
-        if o["layout"] not in ("long", "wide"):
-            raise self._fail(f"layout must be \"long\" or \"wide\", not {o['layout']!r}")
         if o["layout"] == "wide" and not o["columns"]:
             raise self._fail("layout \"wide\" needs columns = { sensor = [x, y, z, ...] }")
         for sensor, cols in o["columns"].items():
@@ -101,8 +99,6 @@ class EmCsv:
             raise self._fail("without a time_column, sample_rate_hz must be positive")
         if o["time_scale_s"] <= 0 or o["length_scale_mm"] <= 0:
             raise self._fail("time_scale_s and length_scale_mm must be positive")
-        if o["decimal"] not in (".", ","):
-            raise self._fail("decimal must be \".\" or \",\"")
         if o["skip_rows"] < 0:
             raise self._fail("skip_rows must be >= 0")
 
@@ -249,7 +245,8 @@ def register_trackers(register):
         "em-csv", _factory,
         options={
             "path": Option(str, help="the CSV file (relative to the config file)"),
-            "layout": Option(str, "long", '"long" (row per sensor sample) or "wide"'),
+            "layout": Option(str, "long", '"long" (row per sensor sample) or "wide"',
+                             choices=("long", "wide")),
             "time_column": Option(str, "t_s", 'time column; "" when rows are evenly spaced'),
             "time_scale_s": Option(float, 1.0, "seconds per unit of the time column"),
             "sample_rate_hz": Option(float, 0.0, "row rate when there is no time column"),
@@ -262,7 +259,7 @@ def register_trackers(register):
             "columns": Option(dict, {}, "wide layout: sensor → [x, y, z(, qw, qx, qy, qz)]"),
             "sensors": Option(dict, {}, "sensor id → keypoint name"),
             "delimiter": Option(str, "", 'field separator; "" detects , ; or tab'),
-            "decimal": Option(str, ".", 'decimal mark, "." or ","'),
+            "decimal": Option(str, ".", 'decimal mark, "." or ","', choices=(".", ",")),
             "skip_rows": Option(int, 0, "preamble lines before the header"),
             "realtime": Option(bool, True, "emit each sample at its time (false: all at once)"),
             "offset_s": Option(float, 0.0, "where the first sample lands after start()"),
