@@ -86,10 +86,6 @@ class LaserSamples:
     def n_planes(self) -> int:
         return int(self.plane.max()) + 1 if len(self) else 0
 
-    def with_uv(self, uv_px: np.ndarray) -> "LaserSamples":
-        return LaserSamples(self.R_BE, self.p_BE_mm, uv_px, self.plane, self.group,
-                            list(self.sample_ids))
-
 
 # -- rotations ----------------------------------------------------------------------------------
 
@@ -759,7 +755,7 @@ def check_solution(samples: LaserSamples, x: np.ndarray) -> str | None:
         return "non-finite parameters"
     if x[I_FU] <= 0 or x[I_FV] <= 0:
         return "negative focal length (mirror solution)"
-    _, z, lam = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)
+    _, z, _ = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)
     if not np.all(np.isfinite(z)) or np.any(z <= 0):
         return f"{int(np.sum(~(z > 0)))} spots behind the camera"
     return None
