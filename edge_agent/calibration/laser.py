@@ -36,6 +36,7 @@ from scipy.optimize import least_squares
 # Layout of the full parameter vector.
 I_FU, I_FV, I_AC, I_U0, I_V0 = 0, 1, 2, 3, 4
 I_DIST = slice(5, 9)  # k1, k2, p1, p2
+I_TANGENTIAL = slice(7, 9)  # p1, p2
 I_EULER = slice(9, 12)  # theta, phi, psi of R_BC
 I_T = slice(12, 15)  # t_BC
 I_LTH, I_LPH, I_OY, I_OZ = 15, 16, 17, 18
@@ -226,7 +227,7 @@ def _unflatten(f: np.ndarray, n_planes: int) -> dict[str, Any]:
     f = [float(v) for v in np.real(f)]
     return {
         "fu": f[0], "fv": f[1], "alpha_c": f[2], "u0": f[3], "v0": f[4],
-        "dist": f[5:9],
+        "dist": f[I_DIST],  # the flat vector starts with x[0:9]
         "R_BC": [f[9:12], f[12:15], f[15:18]],
         "cam_euler_deg": f[18:21],
         "cam_t_mm": f[21:24],
@@ -248,7 +249,7 @@ def make_vector(*, fu: float, fv: float, alpha_c: float, u0: float, v0: float,
         raise ValueError("laser_o_mm[0] must be 0 (DESIGN §10 convention)")
     x = np.zeros(n_params(len(planes)))
     x[0:5] = [fu, fv, alpha_c, u0, v0]
-    x[5:9] = dist
+    x[I_DIST] = dist
     x[9:12] = cam_euler_rad
     x[12:15] = cam_t_mm
     x[I_LTH], x[I_LPH] = laser_theta_rad, laser_phi_rad
@@ -711,9 +712,9 @@ def free_mask(n_planes: int, *, fix_principal_point: bool, distortion: str) -> n
     if fix_principal_point:
         free[[I_AC, I_U0, I_V0]] = False
     if distortion == "none":
-        free[5:9] = False
+        free[I_DIST] = False
     elif distortion == "radial":
-        free[7:9] = False
+        free[I_TANGENTIAL] = False
     return free
 
 
@@ -808,7 +809,7 @@ def _fixed_list(x: np.ndarray, free: np.ndarray, n_planes: int, distortion: str,
         for i, name in ((I_U0, "u0"), (I_V0, "v0")):
             out.append({"name": name, "value": float(x[i]), "reason": f"{why}; fixed at {where}"})
         out.append({"name": "alpha_c", "value": 0.0, "reason": f"{why}; zero skew assumed"})
-    for i, name in zip(range(5, 9), ("k1", "k2", "p1", "p2")):
+    for i, name in zip(range(I_DIST.start, I_DIST.stop), PARAM_NAMES[I_DIST]):
         if not free[i]:
             out.append({"name": name, "value": 0.0,
                         "reason": f"not estimated with --distortion {distortion}"})
@@ -849,7 +850,7 @@ def calibrate(samples: LaserSamples, image_size: tuple[int, int], *,
         f = math.sqrt(abs(x2[I_FU] * x2[I_FV])) or float(max(w, h))
         x2[I_FU] = x2[I_FV] = f
         x2[I_U0], x2[I_V0], x2[I_AC] = pp[0], pp[1], 0.0
-        x2[5:9] = 0.0
+        x2[I_DIST] = 0.0
         stage1 = free_mask(n_planes, fix_principal_point=True, distortion="none")
         x2, _ = refine(samples, x2, stage1)
         x2, ok2 = refine(samples, x2, free)
