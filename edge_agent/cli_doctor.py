@@ -23,6 +23,7 @@ from . import config as config_mod
 from .cli import cli, emit_json, fail_runtime, fail_usage, get_host
 from .config import ConfigError
 from .plugins import PluginHost, PluginUnavailable
+from .source_health import report as source_report
 from .types import DeviceLost, PluginContext, PluginError, SourceEnded
 
 #: Where the device nodes are; tests point this at a temporary tree.
@@ -128,19 +129,14 @@ def source_health(cfg: config_mod.Config, host: PluginHost, seconds: float) -> d
             report["error"] = f"{type(exc).__name__}: {exc}"
         finally:
             if source is not None:
-                if hasattr(source, "health"):
-                    report["health"] = _plain(source.health())
-                if hasattr(source, "info"):
-                    report["info"] = source.info()
+                for what in ("health", "info"):
+                    if (value := source_report(source, what)) is not None:
+                        report[what] = value
                 try:
                     source.close()
                 except Exception as exc:  # noqa: BLE001
                     report["error"] = report["error"] or f"close failed: {exc}"
     return report
-
-
-def _plain(health: Any) -> dict[str, Any]:
-    return {k: getattr(health, k) for k in ("fps", "n_frames", "n_dropped", "last_frame_age_s")}
 
 
 def collect(host: PluginHost, cfg: config_mod.Config | None, seconds: float) -> dict[str, Any]:

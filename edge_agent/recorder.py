@@ -11,7 +11,6 @@ arrives. All writes go through the store's `Writer`.
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import queue
 import threading
@@ -23,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from . import kinematics as kin
+from . import source_health
 from .config import Config
 from .plugins import PluginHost, Provider
 from .store import Writer
@@ -169,11 +169,9 @@ class Recorder:
 
     def _start_capture(self) -> None:
         _start_or_fail(f"source {self.config.source.plugin!r}", self.source.open)
-        if hasattr(self.source, "info"):
-            info = self.source.info()
-            self.writer.run(lambda db: db.execute(
-                "update sessions set source_info_json = ? where id = ?",
-                [json.dumps(info, default=str), self.session.id]))
+        info = source_health.report(self.source, "info")
+        if info is not None:
+            self.writer.run(lambda db: st.set_source_info(db, self.session.id, info))
         self._capture_thread = threading.Thread(target=self._capture, name="capture", daemon=True)
         self._capture_thread.start()
 
@@ -355,9 +353,7 @@ class Recorder:
         self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps),
                                  health_at_start=self._source_health() or {})
         self._hook("trial_started", trial=info)
-        self.writer.run(lambda db: db.execute(
-            "update events set trial_id = ? where session_id = ? and trial_id is null and "
-            "t_ns between ? and ?", [info.id, self.session.id, start, go.t_ns]))
+        self.writer.run(lambda db: st.assign_events(db, self.session.id, info.id, start, go.t_ns))
         for frame in [f for f in self._frames if self.trial.contains(f.t_ns)]:
             self._process(frame)
         self._frames.clear()
@@ -430,12 +426,7 @@ class Recorder:
 
     def _source_health(self) -> dict[str, Any] | None:
         """The source's own health (cumulative since it opened), when it reports one."""
-        if not hasattr(self.source, "health"):
-            return None
-        try:
-            return _asdict(self.source.health())
-        except Exception as exc:  # noqa: BLE001 - health is a report, not a reason to stop
-            return {"error": str(exc)}
+        return source_health.report(self.source, "health")
 
     def _shutdown(self) -> None:
         self.stop_requested.set()
@@ -509,8 +500,3 @@ def _sample_row(trial_id: int, s: TrackerSample) -> dict[str, Any]:
     return {"trial_id": trial_id, "sensor": s.sensor, "t_ns": s.t_ns, "frame": s.frame,
             "x_mm": s.x_mm, "y_mm": s.y_mm, "z_mm": s.z_mm, "qw": s.qw, "qx": s.qx,
             "qy": s.qy, "qz": s.qz, "quality": s.quality, "flags": s.flags}
-
-
-def _asdict(obj: Any) -> dict[str, Any]:
-    import dataclasses
-    return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else dict(obj)

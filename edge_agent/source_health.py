@@ -1,11 +1,13 @@
 """The live part of a source's `health()`: frame rate over recent stamps and the age of the
-last arrival, computed one way for every source so `doctor` and the per-trial records compare
-like with like."""
+last arrival, computed one way for every source, and read one way by the recorder and
+`doctor`, so the per-trial records and the doctor report compare like with like."""
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
+from typing import Any
 
 from .types import SourceHealth
 
@@ -31,3 +33,19 @@ class ArrivalMeter:
             fps = (len(recent) - 1) * 1e9 / (recent[-1] - recent[0])
         age = None if self._last_rx_ns is None else (time.monotonic_ns() - self._last_rx_ns) / 1e9
         return SourceHealth(fps=fps, n_frames=n_frames, n_dropped=n_dropped, last_frame_age_s=age)
+
+
+def report(source: Any, what: str) -> dict[str, Any] | None:
+    """`source.health()` or `source.info()` as a plain dict.
+
+    None when the source has no such method; `{"error": ...}` when asking fails, because a
+    report must stop neither a recording nor a doctor run.
+    """
+    method = getattr(source, what, None)
+    if method is None:
+        return None
+    try:
+        value = method()
+    except Exception as exc:  # noqa: BLE001 - see above
+        return {"error": str(exc) or type(exc).__name__}
+    return dataclasses.asdict(value) if dataclasses.is_dataclass(value) else dict(value)

@@ -119,12 +119,6 @@ class Store:
         return list(self.db.query(
             "select * from trials where session_id = ? order by idx", [session_id]))
 
-    def trial(self, trial_id: int) -> dict[str, Any]:
-        rows = list(self.db.query("select * from trials where id = ?", [trial_id]))
-        if not rows:
-            raise StoreError(f"{self.path}: no trial {trial_id}")
-        return rows[0]
-
     def events(self, trial_id: int) -> list[dict[str, Any]]:
         return list(self.db.query(
             "select kind, t_ns, seq, device_t_us, source, detail from events where trial_id = ? "
@@ -332,6 +326,19 @@ def create_session(db: sqlite_utils.Database, *, subject: str, config: dict[str,
                    "origin) values (?, ?, ?, ?, ?)",
                    [session_id, p["name"], p["kind"], p.get("version", ""), p.get("origin", "")])
     return SessionInfo(session_id, subject, started, Path(workdir))
+
+
+def set_source_info(db: sqlite_utils.Database, session_id: int, info: dict[str, Any]) -> None:
+    """What the source negotiated (size, rate, format, device), once per session."""
+    db.execute("update sessions set source_info_json = ? where id = ?",
+               [json.dumps(info, default=str), session_id])
+
+
+def assign_events(db: sqlite_utils.Database, session_id: int, trial_id: int, start_t_ns: int,
+                  end_t_ns: int) -> None:
+    """Events stored before a trial started but inside its span (its pre-roll) belong to it."""
+    db.execute("update events set trial_id = ? where session_id = ? and trial_id is null and "
+               "t_ns between ? and ?", [trial_id, session_id, start_t_ns, end_t_ns])
 
 
 def start_trial(db: sqlite_utils.Database, *, session_id: int, index: int, go_t_ns: int,
