@@ -14,15 +14,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hil_mocks.synthetic_scene import Scenario, min_jerk
+
 PHOTO = Path(__file__).parent / "data" / "hands" / "hand_dark.jpg"
 #: Height of the hand in the clip (px) and its resting centre as a fraction of the frame.
 HAND_HEIGHT_PX = 300
 REST_AT = (0.35, 0.5)
-
-
-def _min_jerk(tau: np.ndarray) -> np.ndarray:
-    tau = np.clip(tau, 0.0, 1.0)
-    return 10 * tau**3 - 15 * tau**4 + 6 * tau**5
 
 
 def build_clip(video: Path, *, period_s: float, first_go_s: float, fps: float = 60.0,
@@ -42,7 +39,9 @@ def build_clip(video: Path, *, period_s: float, first_go_s: float, fps: float = 
     n = int(round(period_s * fps))
     t = np.arange(n) / fps
     phase = (t - first_go_s) % period_s
-    dx = reach_px * (_min_jerk((phase - reaction_s) / reach_s) - _min_jerk((phase - back_at_s) / reach_s))
+    out_s, _ = min_jerk((phase - reaction_s) / reach_s)
+    back_s, _ = min_jerk((phase - back_at_s) / reach_s)
+    dx = reach_px * (out_s - back_s)
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
     try:
         for shift in dx:
@@ -55,9 +54,8 @@ def build_clip(video: Path, *, period_s: float, first_go_s: float, fps: float = 
     return video
 
 
-def camera_calibration(width: int, height: int, hfov_deg: float = 60.0) -> dict:
-    """A plausible webcam (camera JSON of DESIGN §8): the photo's real camera is unknown."""
-    f = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
-    return {"image_size": [width, height],
-            "K": [[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]],
+def camera_calibration(width: int, height: int) -> dict:
+    """A plausible webcam (camera JSON of DESIGN §8), the synthetic scene's 60° one: the
+    photo's real camera is unknown, so no fit error and no table pose."""
+    return {"image_size": [width, height], "K": Scenario.intrinsics(width, height).tolist(),
             "dist": [0.0, 0.0, 0.0, 0.0, 0.0], "rms_px": None, "per_view_rms_px": []}
