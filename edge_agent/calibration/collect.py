@@ -150,7 +150,6 @@ class Collector:
         self.pure_translation_deg = pure_translation_deg
         self.frames: deque[Frame] = deque(maxlen=8)
         self.image_size: tuple[int, int] | None = None
-        self.warnings: list[str] = []
 
     def run(self, steps: list[Step], writer: SamplesWriter) -> int:
         previous: RestPose | None = None
@@ -168,10 +167,8 @@ class Collector:
             else:
                 turned = math.degrees(rotation_angle(start_of_group[step.group].R.T @ pose.R))
                 if turned > self.pure_translation_deg:
-                    msg = (f"sample {writer.n + 1}: the tool turned {turned:.1f}° since the start "
-                           "pose; the protocol wants pure translations")
-                    self.warnings.append(msg)
-                    self.say("warning: " + msg)
+                    self.say(f"warning: sample {writer.n + 1}: the tool turned {turned:.1f}° "
+                             "since the start pose; the protocol wants pure translations")
             writer.add(step, pose, uv)
             previous = pose
         return writer.n
