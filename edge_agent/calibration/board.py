@@ -147,8 +147,6 @@ class BoardCalibration:
     dist: np.ndarray  # k1, k2, p1, p2, k3
     rms_px: float
     views: list[View]
-    rvecs: list[np.ndarray]
-    tvecs: list[np.ndarray]
     rejected: list[dict[str, str]]
     coverage: float
     diversity_deg: float
@@ -191,7 +189,7 @@ def calibrate_views(views: list[View], image_size: tuple[int, int], *,
         raise BoardError(f"only {len(views)} usable view(s); need at least {MIN_VIEWS} "
                          f"(rejected: {_summary(rejected)})")
     while True:
-        K, dist, rms, rvecs, tvecs = _calibrate(views, image_size)
+        K, dist, rms, rvecs = _calibrate(views, image_size)
         worst = int(np.argmax([v.rms_px for v in views]))
         median = float(np.median([v.rms_px for v in views]))
         limit = max(rms_outlier_factor * median, rms_floor_px)
@@ -204,9 +202,8 @@ def calibrate_views(views: list[View], image_size: tuple[int, int], *,
     diversity = max((math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
                      for i, a in enumerate(normals) for b in normals[i + 1:]), default=0.0)
     cal = BoardCalibration(
-        image_size=image_size, K=K, dist=dist, rms_px=rms, views=views, rvecs=rvecs,
-        tvecs=tvecs, rejected=rejected, coverage=coverage(views, image_size),
-        diversity_deg=diversity)
+        image_size=image_size, K=K, dist=dist, rms_px=rms, views=views, rejected=rejected,
+        coverage=coverage(views, image_size), diversity_deg=diversity)
     if len(views) < FEW_VIEWS:
         cal.warnings.append(f"only {len(views)} views; use at least {FEW_VIEWS}")
     if diversity < MIN_DIVERSITY_DEG:
@@ -233,7 +230,7 @@ def _calibrate(views: list[View], image_size: tuple[int, int]):
         proj, _ = cv2.projectPoints(v.detection.object_points, r, t, K, dist)
         err = proj.reshape(-1, 2) - v.detection.image_points
         v.rms_px = float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
-    return K, np.asarray(dist, dtype=float).ravel()[:5], float(rms), list(rvecs), list(tvecs)
+    return K, np.asarray(dist, dtype=float).ravel()[:5], float(rms), list(rvecs)
 
 
 def coverage(views: list[View], image_size: tuple[int, int]) -> float:
