@@ -197,11 +197,7 @@ class FileSource:
         return self._index * self._frame_interval_ns()
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> FileSource:
-    return FileSource(options, ctx)
-
-
 @hookimpl
 def register_sources(register) -> None:
-    register("file", _factory, options=OPTIONS,
+    register("file", FileSource, options=OPTIONS,
              summary="video file; host timestamps from VIDEO.timestamps.csv when present")

@@ -148,11 +148,7 @@ class SyntheticSource:
         return frame
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> SyntheticSource:
-    return SyntheticSource(options, ctx)
-
-
 @hookimpl
 def register_sources(register) -> None:
-    register("synthetic", _factory, options=OPTIONS,
+    register("synthetic", SyntheticSource, options=OPTIONS,
              summary="rendered marker-glove reach-to-grasp scene with ground truth")
