@@ -141,6 +141,13 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def perp_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors e1, e2 = n × e1 completing unit vector n to a right-handed basis."""
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
 def nearest_rotation(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(M)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
@@ -455,9 +462,7 @@ def _fit_homographies(groups: list[_GroupMap], data: list[tuple[np.ndarray, np.n
 def _refine_beam(samples: LaserSamples, groups: list[_GroupMap], d0: np.ndarray) -> np.ndarray:
     """The beam direction that makes every group's spots a 2D homography of the tool
     positions projected along the beam (two parameters in the tangent plane of d0)."""
-    e1 = np.cross(d0, [1.0, 0, 0] if abs(d0[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d0, e1)
+    e1, e2 = perp_basis(d0)
     for g in groups:
         g.ref = np.eye(3)[np.argmin(np.abs(g.R @ d0))]
     data = [(samples.p_BE_mm[g.idx], samples.uv_px[g.idx]) for g in groups]
@@ -604,9 +609,7 @@ def _camera_from_plane(X: np.ndarray, uv: np.ndarray, a: np.ndarray, pp: tuple[f
     """Camera from one plane: homography, then fu, fv with a fixed principal point and no skew
     (Zhang's two constraints become linear in 1/fu², 1/fv²)."""
     n = a / np.linalg.norm(a)
-    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
+    e1, e2 = perp_basis(n)
     origin = X.mean(axis=0)
     s2 = np.column_stack([(X - origin) @ e1, (X - origin) @ e2])
     H = _homography(s2, uv)

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from .laser import (I_EULER, I_FU, I_PLANES, I_T, PARAM_NAMES, LaserCalibrationError,
-                    LaserSamples, calibrate, laser_direction, make_vector, project,
-                    quat_to_matrix, rot_zyx)
+                    LaserSamples, calibrate, laser_direction, make_vector, perp_basis,
+                    project, quat_to_matrix, rot_zyx)
 
 IMAGE_SIZE = (640, 480)
 #: The chapter's principal point, fixed for one plane; our image centre would be (319.5, 239.5)
@@ -57,8 +57,7 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if np.linalg.norm(v) < 1e-12:
         if c > 0:
             return np.eye(3)
-        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        return _axis_angle(axis / np.linalg.norm(axis), math.pi)
+        return _axis_angle(perp_basis(a)[0], math.pi)
     vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
     return np.eye(3) + vx + vx @ vx / (1 + c)
 
@@ -170,9 +169,7 @@ def _cone_direction(axis: np.ndarray, half_angle_deg: float, rng: np.random.Gene
     c = rng.uniform(cos_max, 1.0)
     s = math.sqrt(1 - c * c)
     phi = rng.uniform(0, 2 * math.pi)
-    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(axis, e1)
+    e1, e2 = perp_basis(axis)
     return c * axis + s * (math.cos(phi) * e1 + math.sin(phi) * e2)
 
 
