@@ -24,8 +24,6 @@ from typing import Any
 from edge_agent.plugins import Option
 from edge_agent.types import DeviceLost, Event, PluginContext, PluginError
 
-log = logging.getLogger(__name__)
-
 #: How long one read may block, so the thread notices `close()` promptly.
 READ_TIMEOUT_S = 0.05
 
@@ -94,10 +92,6 @@ class SerialDevice:
     @property
     def clock_name(self) -> str:
         return self.source if self._segment == 1 else f"{self.source}#{self._segment}"
-
-    @property
-    def connected(self) -> bool:
-        return self._ser is not None
 
     def start(self) -> None:
         if self._thread is not None:
