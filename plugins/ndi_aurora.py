@@ -44,7 +44,6 @@ COMM_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200:
               921600: "6", 1228739: "7", 230400: "A"}
 HANDLE_VALID, HANDLE_MISSING, HANDLE_DISABLED = 0x01, 0x02, 0x04
 FLAG_OUT_OF_VOLUME = 0x40
-FLAG_PARTIALLY_IN_VOLUME = 0x80
 FLAG_MISSING = HANDLE_MISSING << 16
 ERROR_INVALID_IN_MODE = 0x0C
 RESET_TIMEOUT_S = 7.0
@@ -357,7 +356,8 @@ class NdiAurora(SerialDevice):
         frames = [f for _, _, _, _, f in handles if f is not None]
         if not frames:
             return
-        newest = self.unwrapper.unwrap(max(frames), bound_ns)
+        base = max(frames)
+        newest = self.unwrapper.unwrap(base, bound_ns)
         if newest <= self._newest:
             self._stats["repeated_replies"] += 1  # polled faster than the frame rate: expected
             return
@@ -367,15 +367,13 @@ class NdiAurora(SerialDevice):
         self._stats["frames"] += 1
         self.fit.add(newest, bound_ns)
         self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(newest), bound_ns, "read"))
-        base = max(frames)
         for handle, status, transform, port_status, frame in handles:
             if frame is None:
                 continue
             unwrapped = newest - (base - frame)
-            key = handle
-            if unwrapped <= self._last_frame.get(key, -1):
+            if unwrapped <= self._last_frame.get(handle, -1):
                 continue
-            self._last_frame[key] = unwrapped
+            self._last_frame[handle] = unwrapped
             name = self.sensors.get(f"{handle:02X}", f"{handle:02X}")
             t_ns = min(self.fit.to_host(unwrapped), bound_ns)
             flags = (port_status or 0) | (status << 16)
