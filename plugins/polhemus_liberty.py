@@ -69,9 +69,8 @@ class LibertyParser:
     `fault(kind, detail, n=1)`.
     """
 
-    def __init__(self, stations: set[int] | None, fault: Any, body: struct.Struct = BODY) -> None:
+    def __init__(self, stations: set[int] | None, fault: Any) -> None:
         self.stations = stations
-        self.body = body
         self.fault = fault
         self._buf = bytearray()
         self._start = 0  # stream position of _buf[0]
@@ -93,7 +92,7 @@ class LibertyParser:
                 return False
         if at + HEADER > len(b):
             return None
-        return struct.unpack_from("<H", b, at + 6)[0] == self.body.size
+        return struct.unpack_from("<H", b, at + 6)[0] == BODY.size
 
     def feed(self, data: bytes, t_ns: int) -> list[Record]:
         self._buf += data
@@ -113,7 +112,7 @@ class LibertyParser:
                 self.fault("bad_header", bytes(self._buf[:HEADER]))
                 self._drop(2)
                 continue
-            end = HEADER + self.body.size
+            end = HEADER + BODY.size
             if len(self._buf) < end:
                 break
             # A record cut short: the next header begins inside this one's body.
@@ -152,7 +151,7 @@ class LibertyParser:
     def _parse(self, end: int) -> Record | None:
         b = self._buf
         station, command, error = b[2], b[3], b[4]
-        values = self.body.unpack_from(b, HEADER)
+        values = BODY.unpack_from(b, HEADER)
         frame, distortion, x, y, z, qw, qx, qy, qz = values
         if error:
             self.fault("device_error", f"station {station} error 0x{error:02X}")
@@ -199,7 +198,7 @@ class PolhemusLiberty(SerialDevice):
             raise PluginError(f"{self.source}: frame_rate_hz must be positive")
         self.fit = ClockFit(1e9 / self.frame_rate_hz, window_s=options["clock_window_s"])
         self.unwrapper = Unwrapper(32, self.frame_rate_hz)
-        self._parser = LibertyParser(self.stations, self.fault)
+        self._parser: LibertyParser  # a fresh one per connection, built by _setup
         self._frame = -1
         self._last_by_station: dict[int, int] = {}
 
