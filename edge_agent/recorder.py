@@ -401,6 +401,8 @@ class Recorder:
         self.trial = None
         trial.end_t_ns = min(trial.end_t_ns, end_t_ns)
         trial.video.close()
+        if trial.video.error:  # the data stands; the trial must say its video does not
+            reason = "; ".join(filter(None, [reason, f"video failed: {trial.video.error}"]))
         metrics: dict[str, float | None] = {}
         if status == "complete":
             metrics = trial_metrics(trial.t_ns, trial.points, trial.info.go_t_ns,

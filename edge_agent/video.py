@@ -25,7 +25,6 @@ class VideoSink:
         self.timestamps_path = Path(timestamps_path)
         self.fps = fps
         self.error: str | None = None
-        self.n_written = 0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name=f"video-{self.video_path.stem}",
                                         daemon=True)
@@ -53,7 +52,6 @@ class VideoSink:
                         writer = MjpegAviWriter(self.video_path, self.fps, w, h)
                     writer.write(image)
                     csv.write(f"{index},{t_ns}\n")
-                    self.n_written += 1
                     if self._q.empty():
                         writer.sync()
                         csv.flush()

@@ -140,3 +140,19 @@ def test_unfinished_trials_become_incomplete_on_next_start(tmp_path, host):
     with Store(cfg.store_path) as store:
         assert store.trials(1)[0]["status"] == "incomplete"
         assert sqlite3.connect(cfg.store_path).execute("pragma integrity_check").fetchone()[0] == "ok"
+
+
+def test_a_trial_whose_video_failed_says_so(tmp_path, host, monkeypatch):
+    from edge_agent import video
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(video, "MjpegAviWriter", full_disk)
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=250, start_ns=start)
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    assert [r.status for r in rec.run()] == ["complete"]  # keypoints and metrics still stand
+    with Store(cfg.store_path) as store:
+        (trial,) = store.trials(rec.session.id)
+    assert "video failed" in trial["end_reason"] and "No space left" in trial["end_reason"]
