@@ -319,13 +319,7 @@ def _fit_group_map(samples: LaserSamples, idx: np.ndarray, plane: int) -> _Group
     R = nearest_rotation(samples.R_BE[idx].mean(axis=0))
     p_c, p_s = _normalizer(P)
     u_c, u_s = _normalizer(U)
-    Pn, Un = (P - p_c) * p_s, (U - u_c) * u_s
-    rows = []
-    for (X, Y, Z), (u, v) in zip(Pn, Un):
-        h = [X, Y, Z, 1.0]
-        rows.append([*h, 0, 0, 0, 0, *(-u * np.array(h))])
-        rows.append([0, 0, 0, 0, *h, *(-v * np.array(h))])
-    A = np.asarray(rows)
+    A = _dlt_rows((P - p_c) * p_s, (U - u_c) * u_s)
     _, s, Vt = np.linalg.svd(A, full_matrices=False)
     if s[-2] < 1e-9 * s[0]:
         raise LaserCalibrationError(
@@ -569,18 +563,9 @@ def _camera_from_points(X: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.n
     """DLT of the 3×4 camera from non-coplanar points, then K, R_BC and centre by RQ."""
     xc, xs = _normalizer(X)
     uc, us = _normalizer(uv)
-    Xn, Un = (X - xc) * xs, (uv - uc) * us
-    rows = []
-    for (a, b, c), (u, v) in zip(Xn, Un):
-        h = np.array([a, b, c, 1.0])
-        rows.append([*h, 0, 0, 0, 0, *(-u * h)])
-        rows.append([0, 0, 0, 0, *h, *(-v * h)])
-    Pn = np.linalg.svd(np.asarray(rows), full_matrices=False)[2][-1].reshape(3, 4)
-    Tu = np.array([[us, 0, -us * uc[0]], [0, us, -us * uc[1]], [0, 0, 1]])
-    Tx = np.eye(4)
-    Tx[:3, :3] *= xs
-    Tx[:3, 3] = -xs * xc
-    P = np.linalg.solve(Tu, Pn @ Tx)
+    A = _dlt_rows((X - xc) * xs, (uv - uc) * us)
+    Pn = np.linalg.svd(A, full_matrices=False)[2][-1].reshape(3, 4)
+    P = np.linalg.solve(_normalizing_matrix(uc, us), Pn @ _normalizing_matrix(xc, xs))
     M = P[:, :3]
     if np.linalg.det(M) < 0:
         P, M = -P, -M
@@ -642,14 +627,23 @@ def _camera_from_plane(X: np.ndarray, uv: np.ndarray, a: np.ndarray, pp: tuple[f
 
 
 def _dlt_rows(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The direct-linear-transform equations of a homography from normalised 2D points."""
-    x, y = src[:, 0], src[:, 1]
-    u, v = dst[:, 0], dst[:, 1]
-    one, zero = np.ones_like(x), np.zeros_like(x)
-    A = np.empty((2 * len(x), 9))
-    A[0::2] = np.column_stack([x, y, one, zero, zero, zero, -u * x, -u * y, -u])
-    A[1::2] = np.column_stack([zero, zero, zero, x, y, one, -v * x, -v * y, -v])
+    """The direct-linear-transform equations of a projective map from normalised points
+    (N, d) to normalised pixels (N, 2): two rows of 3(d + 1) per point (d = 2: a homography,
+    d = 3: a 3×4 camera)."""
+    h = np.column_stack([src, np.ones(len(src))])
+    zero = np.zeros_like(h)
+    A = np.empty((2 * len(src), 3 * h.shape[1]))
+    A[0::2] = np.hstack([h, zero, -dst[:, :1] * h])
+    A[1::2] = np.hstack([zero, h, -dst[:, 1:2] * h])
     return A
+
+
+def _normalizing_matrix(c: np.ndarray, s: float) -> np.ndarray:
+    """The homogeneous matrix of x -> (x - c) s (the normalisation of `_normalizer`)."""
+    T = np.eye(len(c) + 1)
+    T[:-1, :-1] *= s
+    T[:-1, -1] = -s * c
+    return T
 
 
 def _dlt_homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -660,9 +654,7 @@ def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     sc, ss = _normalizer(src)
     dc, ds = _normalizer(dst)
     Hn = _dlt_homography((src - sc) * ss, (dst - dc) * ds)
-    Ts = np.array([[ss, 0, -ss * sc[0]], [0, ss, -ss * sc[1]], [0, 0, 1]])
-    Td = np.array([[ds, 0, -ds * dc[0]], [0, ds, -ds * dc[1]], [0, 0, 1]])
-    return np.linalg.solve(Td, Hn @ Ts)
+    return np.linalg.solve(_normalizing_matrix(dc, ds), Hn @ _normalizing_matrix(sc, ss))
 
 
 # -- refinement ---------------------------------------------------------------------------------
