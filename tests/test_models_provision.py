@@ -47,9 +47,6 @@ def test_provision_from_wheel_is_complete_then_idempotent_then_repairs(originals
     assert manifest["converter_version"] == prov.CONVERTER_VERSION
     for name, digest in manifest["files"].items():
         assert prov.file_sha256(out / name) == digest
-    with zipfile.ZipFile(out / "hand_landmarker.task") as task:
-        assert task.read("hand_detector.tflite") == originals["palm_detection_full.tflite"]
-        assert task.read("hand_landmarks_detector.tflite") == originals["hand_landmark_full.tflite"]
 
     stamp = (out / "hand_landmark_lite.onnx").stat().st_mtime_ns
     assert prov.provision(directory=out, from_wheel=wheel).up_to_date

@@ -31,7 +31,6 @@ CATALOG: dict[str, str] = {
     "palm_detection_full.tflite": "original palm detector, full (checked by sha256)",
     "hand_landmark_lite.tflite": "original hand landmark model, lite (checked by sha256)",
     "hand_landmark_full.tflite": "original hand landmark model, full (checked by sha256)",
-    "hand_landmarker.task": "MediaPipe Tasks bundle of the full pair (mediapipe-hands)",
 }
 
 MANIFEST = "manifest.json"

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
-import io
 import json
 import subprocess
 import sys
@@ -61,13 +60,6 @@ OUTPUT_NAMES = {
 #: first convolution, so the detector copies its crop into the tensor and nothing more.
 INPUT_LAYOUT = "nchw"
 PIXEL_SCALE = 1.0 / 255.0
-
-#: The MediaPipe Tasks bundle layout HandLandmarker expects (only the full pair carries the
-#: metadata Tasks needs).
-TASK_BUNDLE = {
-    "hand_detector.tflite": "palm_detection_full.tflite",
-    "hand_landmarks_detector.tflite": "hand_landmark_full.tflite",
-}
 
 
 class ProvisionError(Exception):
@@ -172,7 +164,6 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
         except ValueError as exc:  # UnsupportedModel or no fold: only if the pinned bytes changed
             raise ProvisionError(f"{name}: {exc}") from None
         written[f"{stem}.onnx"] = model.SerializeToString()
-    written["hand_landmarker.task"] = _task_bundle(originals)
 
     files = {}
     for name, data in written.items():
@@ -264,17 +255,6 @@ def _from_download(log: Callable[[str], None]) -> tuple[dict[str, bytes], str]:
         except ProvisionError as exc:
             exc.usage = False
             raise
-
-
-def _task_bundle(originals: dict[str, bytes]) -> bytes:
-    """A deterministic zip (fixed timestamps, stored) so its sha256 is stable across runs."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as z:
-        for member, name in TASK_BUNDLE.items():
-            info = zipfile.ZipInfo(member, date_time=(2024, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            z.writestr(info, originals[name])
-    return buf.getvalue()
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
