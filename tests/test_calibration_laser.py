@@ -67,7 +67,7 @@ def test_single_plane_fixes_principal_point_and_skew_and_says_so():
 
 
 def test_result_json_has_the_contract_keys():
-    _, samples = _samples(2, noise_px=0.5)
+    truth, samples = _samples(2, noise_px=0.5)
     doc = L.calibrate(samples, sim.IMAGE_SIZE).to_json()
     for key in ("initial", "refined", "sigma", "rms_px", "n_samples", "fixed"):
         assert key in doc
@@ -77,12 +77,17 @@ def test_result_json_has_the_contract_keys():
             assert key in p
         assert len(p["dist"]) == 4 and np.shape(p["R_BC"]) == (3, 3)
         assert np.shape(p["planes_a_mm"]) == (2, 3)
-    r = doc["refined"]
-    assert r["laser_o_mm"][0] == 0.0
-    R = np.asarray(r["R_BC"])
-    assert np.allclose(R, L.rot_zyx(*np.radians(r["cam_euler_deg"])))
     assert doc["n_samples"] == 80
-    assert np.allclose(np.asarray(doc["T_base_cam"])[:3, :3], R)
+    # against the simulated truth (0.5 px noise; errors here are 0.3 mm, 0.17°, 1.4 mm): the
+    # laser origin within 1 mm, the camera angles and rotation within 0.5°, its centre 5 mm
+    r = doc["refined"]
+    assert np.allclose(r["laser_o_mm"], [0.0, truth[L.I_OY], truth[L.I_OZ]], atol=1.0)
+    assert np.allclose(r["cam_euler_deg"], np.degrees(truth[L.I_EULER]), atol=0.5)
+    R_true = L.rot_zyx(*truth[L.I_EULER])
+    T = np.asarray(doc["T_base_cam"])
+    for R in (np.asarray(r["R_BC"]), T[:3, :3]):
+        assert math.degrees(L.rotation_angle(R_true.T @ R)) < 0.5
+    assert np.allclose(T[:3, 3], truth[L.I_T], atol=5.0)
 
 
 def test_mirror_solution_is_rejected_and_a_second_start_recovers():
