@@ -224,8 +224,6 @@ def _at(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def _open_store(db: Path) -> Store:
-    if not db.exists():
-        fail_usage(f"{db}: no such database")
     try:
         return Store(db, create=False)
     except StoreError as exc:

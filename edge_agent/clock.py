@@ -226,10 +226,6 @@ class ClockFit:
         return self._ready
 
     @property
-    def slope_ns_per_unit(self) -> float:
-        return self._slope
-
-    @property
     def drift_ppm(self) -> float:
         """How much faster than nominal the device clock runs (positive: device fast)."""
         return (self.nominal / self._slope - 1.0) * 1e6

@@ -21,8 +21,7 @@ def session_export(store: Store, session_id: int) -> dict[str, Any]:
             "timestamps_path": t["timestamps_path"],
             "kinematics": json.loads(t["kinematics_json"]) if t["kinematics_json"] else None,
             "source_health": json.loads(t["source_health_json"]) if t["source_health_json"] else None,
-            "events": [{k: e[k] for k in ("kind", "t_ns", "seq", "device_t_us", "source", "detail")}
-                       for e in store.events(t["id"])],
+            "events": store.events(t["id"]),
             "tracker_samples": store.tracker_samples(t["id"]),
             "metrics": store.metrics(t["id"]),
         })

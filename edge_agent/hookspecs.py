@@ -3,7 +3,7 @@
 Grouped by lifecycle, as pytest's hookspec.py is. Provider hooks take a `register` callback
 (as llm's `register_models(register)` does) so one plugin module can offer several providers
 and the core learns, per provider, which plugin and distribution it came from. Every hook here
-must have a docstring and a test that calls it (tests/test_hookspecs.py checks both).
+must have a docstring and a test that calls it (tests/test_hooks.py checks both).
 """
 
 from __future__ import annotations

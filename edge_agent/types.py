@@ -32,8 +32,6 @@ MARKER_NAMES = ("thumb_tip", "index_tip", "wrist", "dorsum_1", "dorsum_2")
 #: Clinical aliases: a detector may name a point either way.
 ALIASES = {"index_finger_tip": "index_tip"}
 
-EVENT_KINDS = ("go", "ttl", "cue", "stop", "error")
-
 
 @dataclass(slots=True)
 class Frame:

@@ -156,7 +156,6 @@ class Writer:
         self.flush_interval_s = flush_interval_s
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.error: str | None = None
-        self.n_committed_batches = 0
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="store-writer", daemon=True)
         self._thread.start()
@@ -254,7 +253,6 @@ class Writer:
                         except Exception as exc:  # noqa: BLE001 - the caller sees it
                             futures.append((fut, exc))
                 self._db.execute("commit")
-                self.n_committed_batches += 1
             except sqlite3.Error as exc:
                 try:
                     self._db.execute("rollback")
