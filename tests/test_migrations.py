@@ -1,5 +1,7 @@
 import sqlite3
 
+import pytest
+
 from edge_agent.store import MIGRATIONS, Store, applied, connect, migrate
 
 
@@ -40,10 +42,8 @@ def test_a_failing_migration_leaves_no_trace(tmp_path, monkeypatch):
 
     monkeypatch.setattr(m, "MIGRATIONS", MIGRATIONS + [m999_broken])
     db = connect(tmp_path / "b.db")
-    try:
+    with pytest.raises(RuntimeError, match="boom"):
         m.migrate(db)
-    except RuntimeError:
-        pass
     assert "half_done" not in db.table_names()
     assert "m999_broken" not in applied(db)
 
