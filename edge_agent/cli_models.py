@@ -58,11 +58,11 @@ def provision_cmd(from_wheel: Path | None, directory: Path | None, force: bool,
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON document.")
 def list_cmd(directory: Path | None, as_json: bool) -> None:
     """Every model file: whether it is present and intact, its size and what it is for."""
-    from .models.provision import check, read_manifest
+    from .models.provision import check
 
     where = models.data_dir(directory)
-    state = check(where)
-    manifest = read_manifest(where) or {}
+    manifest = models.read_manifest(where) or {}
+    state = check(where, manifest)
     rows = []
     for name, purpose in models.CATALOG.items():
         path = where / name

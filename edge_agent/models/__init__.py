@@ -70,10 +70,18 @@ def missing(names: list[str] | tuple[str, ...], directory: str | Path | None = N
     return [n for n in names if not (where / n).is_file()]
 
 
+def read_manifest(directory: str | Path | None = None) -> dict | None:
+    """The models directory's manifest, or None when there is none or it is not a JSON object."""
+    try:
+        manifest = json.loads((data_dir(directory) / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) else None
+
+
 def converter_version(directory: str | Path | None = None) -> int | None:
     """The converter version recorded in the manifest (None when there is no manifest)."""
     try:
-        manifest = json.loads((data_dir(directory) / MANIFEST).read_text(encoding="utf-8"))
-        return int(manifest["converter_version"])
-    except (OSError, ValueError, KeyError, TypeError):
+        return int((read_manifest(directory) or {})["converter_version"])
+    except (ValueError, KeyError, TypeError):
         return None

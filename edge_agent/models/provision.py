@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from . import CATALOG, MANIFEST, data_dir
+from . import CATALOG, MANIFEST, data_dir, read_manifest
 from .pixel_input import fold_pixel_input
 from .tflite_to_onnx import CONVERTER_VERSION, convert
 
@@ -94,17 +94,14 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_manifest(directory: Path) -> dict | None:
-    try:
-        return json.loads((directory / MANIFEST).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
+def check(directory: Path, manifest: dict | None = None) -> dict[str, str]:
+    """State of every catalogue file: "ok", "missing", "modified" (sha256 differs) or "unknown".
 
-
-def check(directory: Path) -> dict[str, str]:
-    """State of every catalogue file: "ok", "missing", "modified" (sha256 differs) or "unknown"."""
-    manifest = read_manifest(directory) or {}
-    recorded = manifest.get("files", {})
+    `manifest` is the directory's, when the caller has read it already.
+    """
+    if manifest is None:
+        manifest = read_manifest(directory)
+    recorded = (manifest or {}).get("files", {})
     state = {}
     for name in CATALOG:
         path = directory / name
@@ -117,20 +114,22 @@ def check(directory: Path) -> dict[str, str]:
     return state
 
 
-def is_up_to_date(directory: Path) -> bool:
-    manifest = read_manifest(directory)
+def _is_intact(directory: Path, manifest: dict | None) -> bool:
+    """The manifest is this converter's and every file it records is unchanged."""
     if not manifest or manifest.get("converter_version") != CONVERTER_VERSION:
         return False
-    return all(s == "ok" for s in check(directory).values())
+    return all(s == "ok" for s in check(directory, manifest).values())
 
 
 def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
               force: bool = False, log: Callable[[str], None] = lambda msg: None) -> Result:
     """Make the models directory complete; returns what it found or wrote."""
     directory = data_dir(directory)
-    if from_wheel is None and not force and is_up_to_date(directory):
-        manifest = read_manifest(directory) or {}
-        return Result(directory, manifest.get("source", ""), True, manifest.get("files", {}))
+    # the manifest is read, and the files hashed, once per call
+    manifest = None if force else read_manifest(directory)
+    intact = _is_intact(directory, manifest)
+    if intact and from_wheel is None:
+        return Result(directory, manifest.get("source", ""), True, manifest["files"])
 
     if from_wheel is not None:
         originals, source = _from_wheel(Path(from_wheel)), f"wheel {Path(from_wheel).name}"
@@ -142,9 +141,9 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
             log(f"downloading mediapipe=={MEDIAPIPE_VERSION} (wheel only, no dependencies)")
             originals, source = _from_download(log)
 
-    if not force and _outputs_match(directory, originals):
-        manifest = read_manifest(directory) or {}
-        return Result(directory, manifest.get("source", source), True, manifest.get("files", {}))
+    if intact and all(manifest["files"].get(n) == sha256(d) for n, d in originals.items()):
+        # made from these very originals, and every file intact
+        return Result(directory, manifest.get("source", source), True, manifest["files"])
 
     try:
         directory.mkdir(parents=True, exist_ok=True)
@@ -170,19 +169,10 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
         _write_atomic(directory / name, data)
         files[name] = sha256(data)
     manifest = {"format": 1, "converter_version": CONVERTER_VERSION, "source": source,
-                "mediapipe_models": {n: SOURCES[n][1] for n in SOURCES}, "files": files}
+                "files": files}
     _write_atomic(directory / MANIFEST,
                   (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
     return Result(directory, source, False, files)
-
-
-def _outputs_match(directory: Path, originals: dict[str, bytes]) -> bool:
-    """True when the manifest was made from these very originals and every file is intact."""
-    manifest = read_manifest(directory)
-    if not manifest or not is_up_to_date(directory):
-        return False
-    recorded = manifest.get("files", {})
-    return all(recorded.get(n) == sha256(d) for n, d in originals.items())
 
 
 def _verify(name: str, data: bytes, where: str) -> bytes:
