@@ -120,11 +120,11 @@ class Recorder:
             self.writer.run(st.mark_unfinished_incomplete)
             ctx = self._context()
             providers = self._providers()
-            self.source = providers[0][1].create(cfg.source.options, ctx)
-            self.detector = providers[1][1].create(cfg.detector.options, ctx)
-            self.estimator = providers[2][1].create(cfg.estimator.options, ctx)
+            self.source, self.detector, self.estimator = (
+                p.create(choice.options, ctx)
+                for p, choice in zip(providers, (cfg.source, cfg.detector, cfg.estimator)))
             plugins = [{"name": p.name, "kind": p.kind, "version": p.version, "origin": p.origin}
-                       for _, p in providers]
+                       for p in providers]
             self.session: SessionInfo = self.writer.run(lambda db: st.create_session(
                 db, subject=cfg.session.subject, config=cfg.snapshot(), plugins=plugins,
                 workdir=self.workdir))
@@ -142,14 +142,13 @@ class Recorder:
 
     # -- set-up ------------------------------------------------------------------------------
 
-    def _providers(self) -> list[tuple[str, Provider]]:
+    def _providers(self) -> list[Provider]:
+        """Every configured plugin: source, detector, estimator, then triggers and trackers."""
         cfg = self.config
-        out = [("source", self.host.get("source", cfg.source.plugin)),
-               ("detector", self.host.get("detector", cfg.detector.plugin)),
-               ("estimator", self.host.get("estimator", cfg.estimator.plugin))]
-        out += [("trigger", self.host.get("trigger", t.plugin)) for t in cfg.triggers]
-        out += [("tracker", self.host.get("tracker", t.plugin)) for t in cfg.trackers]
-        return out
+        return ([self.host.get(kind, getattr(cfg, kind).plugin)
+                 for kind in ("source", "detector", "estimator")]
+                + [self.host.get("trigger", t.plugin) for t in cfg.triggers]
+                + [self.host.get("tracker", t.plugin) for t in cfg.trackers])
 
     def _context(self) -> PluginContext:
         return PluginContext(
@@ -214,7 +213,6 @@ class Recorder:
     # -- the loop ----------------------------------------------------------------------------
 
     def _loop(self) -> None:
-        want = self.config.session.trials
         while True:
             if self.writer.error:
                 raise RecorderError(self.writer.error)
@@ -229,7 +227,7 @@ class Recorder:
             self._run_schedule(now)
             if self.trial is not None and self._trial_due(now):
                 self._finish("complete", self.trial.end_t_ns, None)
-            if want is not None and len(self.results) >= want and self.trial is None:
+            if self._enough_trials() and self.trial is None:
                 return
             if self.stop_requested.is_set():
                 if self.trial is not None:
