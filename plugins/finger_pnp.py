@@ -68,7 +68,7 @@ import numpy as np
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import (HAND_LANDMARKS, Frame, Keypoints2D, PluginContext, PluginError,
-                              Point3D, Points3D)
+                              Point3D, Points3D, canonical_name)
 
 from . import pnp_common
 
@@ -141,7 +141,7 @@ class FingerPnP:
         if best is None:
             return out
         for name, (point, quality) in best[1].items():
-            label = pnp_common.output_name(name)
+            label = canonical_name(name)
             out.points[label] = Point3D(label, float(point[0]), float(point[1]),
                                         float(point[2]), quality=float(quality))
         return out

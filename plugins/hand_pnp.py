@@ -27,7 +27,7 @@ import numpy as np
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import (HAND_LANDMARKS, Frame, Keypoints2D, PluginContext, PluginError,
-                              Point3D, Points3D)
+                              Point3D, Points3D, canonical_name)
 
 from . import pnp_common
 
@@ -79,7 +79,7 @@ class HandPnP:
         for name in names:
             x, y, z = R @ np.asarray(world[name], dtype=float) + t
             kp = keypoints.get(name)
-            label = pnp_common.output_name(name)
+            label = canonical_name(name)
             out.points[label] = Point3D(label, float(x), float(y), float(z),
                                         quality=float(kp.confidence * quality))
         return out

@@ -15,7 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from edge_agent.types import Frame, Keypoints2D, PluginContext, PluginError, canonical_name
+from edge_agent.types import Frame, Keypoints2D, PluginContext, PluginError
 
 
 @dataclass(frozen=True)
@@ -159,10 +159,6 @@ def _refined(obj, img, camera, rvec, tvec):
 def fit_quality(rms_px: float, tolerance_px: float) -> float:
     """1 for a perfect fit, 0.5 when the RMS reprojection error equals the tolerance."""
     return 1.0 / (1.0 + (rms_px / tolerance_px) ** 2)
-
-
-def output_name(name: str) -> str:
-    return canonical_name(name)
 
 
 def check_positive(options: dict[str, Any], keys: tuple[str, ...], owner: str) -> None:

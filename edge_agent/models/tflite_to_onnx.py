@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -64,20 +63,6 @@ def convert(tflite_bytes: bytes, *, output_names: Sequence[str] | None = None,
                        graph_name=graph_name, input_layout=input_layout).run()
     onnx.checker.check_model(model, full_check=True)
     return model
-
-
-def convert_file(src: Path, dst: Path, *, output_names: Sequence[str] | None = None,
-                 input_names: Sequence[str] | None = None, input_layout: str = "nhwc") -> None:
-    """Convert `src` (.tflite) to `dst` (.onnx), writing atomically."""
-    import onnx
-
-    data = Path(src).read_bytes()
-    model = convert(data, output_names=output_names, input_names=input_names,
-                    graph_name=Path(src).stem, input_layout=input_layout)
-    tmp = Path(dst).with_suffix(".onnx.tmp")
-    tmp.write_bytes(model.SerializeToString())
-    onnx.load(str(tmp))  # a truncated write would fail here, not in the detector
-    tmp.replace(dst)
 
 
 class _Converter:
