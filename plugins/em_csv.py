@@ -235,14 +235,10 @@ def _sniff(header: str, decimal: str) -> str:
     return max(candidates, key=header.count) if any(header.count(d) for d in candidates) else ","
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> EmCsv:
-    return EmCsv(options, ctx)
-
-
 @hookimpl
 def register_trackers(register):
     register(
-        "em-csv", _factory,
+        "em-csv", EmCsv,
         options={
             "path": Option(str, help="the CSV file (relative to the config file)"),
             "layout": Option(str, "long", '"long" (row per sensor sample) or "wide"',

@@ -38,7 +38,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
 
-from .serial_common import DeviceLost, ProtocolError, SerialDevice, serial_options
+from .serial_common import DeviceLost, ProtocolError, SerialDevice, pyserial_missing, serial_options
 
 COMM_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
               921600: "6", 1228739: "7", 230400: "A"}
@@ -391,14 +391,10 @@ class NdiAurora(SerialDevice):
             self.ctx.emit_sample(sample)
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> NdiAurora:
-    return NdiAurora(options, ctx)
-
-
 @hookimpl
 def register_trackers(register):
     register(
-        "ndi-aurora", _factory,
+        "ndi-aurora", NdiAurora,
         options={
             **serial_options(115200),
             "sensors": Option(dict, {}, 'port handle → keypoint, e.g. { "0A" = "thumb_tip" }'),
@@ -410,11 +406,5 @@ def register_trackers(register):
                                      "frame-clock history the clock fit uses, in seconds"),
         },
         summary="NDI Aurora EM tracker (Combined API, BX polling, CRC-checked)",
-        unavailable=_unavailable(),
+        unavailable=pyserial_missing(),
     )
-
-
-def _unavailable() -> str | None:
-    import importlib.util
-
-    return None if importlib.util.find_spec("serial") else "pyserial is not installed"

@@ -32,7 +32,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
 
-from .serial_common import DeviceLost, ProtocolError, SerialDevice, serial_options
+from .serial_common import DeviceLost, ProtocolError, SerialDevice, pyserial_missing, serial_options
 
 PREAMBLES = (b"LY", b"PA", b"LU")
 OUTPUT_LIST = "O*,9,11,2,7"
@@ -270,14 +270,10 @@ class PolhemusLiberty(SerialDevice):
             r.qw, r.qx, r.qy, r.qz, float(r.distortion), 0))
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> PolhemusLiberty:
-    return PolhemusLiberty(options, ctx)
-
-
 @hookimpl
 def register_trackers(register):
     register(
-        "polhemus-liberty", _factory,
+        "polhemus-liberty", PolhemusLiberty,
         options={
             **serial_options(115200),
             "sensors": Option(dict, {}, 'station → keypoint, e.g. { "1" = "thumb_tip" }'),
@@ -286,11 +282,5 @@ def register_trackers(register):
                                      "frame-clock history the clock fit uses, in seconds"),
         },
         summary="Polhemus Liberty/Patriot EM tracker (binary continuous mode)",
-        unavailable=_unavailable(),
+        unavailable=pyserial_missing(),
     )
-
-
-def _unavailable() -> str | None:
-    import importlib.util
-
-    return None if importlib.util.find_spec("serial") else "pyserial is not installed"

@@ -41,6 +41,13 @@ def serial_options(baudrate: int) -> dict[str, Option]:
     }
 
 
+def pyserial_missing() -> str | None:
+    """The `unavailable` reason of a serial plugin: None when pyserial can be imported."""
+    import importlib.util
+
+    return None if importlib.util.find_spec("serial") else "pyserial is not installed"
+
+
 class FaultLog:
     """Counts bad input by kind and logs only the first of each kind.
 

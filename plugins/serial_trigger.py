@@ -28,7 +28,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, Event, PluginContext, PluginError
 
-from .serial_common import DeviceLost, SerialDevice, serial_options
+from .serial_common import DeviceLost, SerialDevice, pyserial_missing, serial_options
 
 MAX_LINE = 128
 #: Consecutive unanswered pings after which a box that did answer before counts as lost.
@@ -177,14 +177,10 @@ class SerialTrigger(SerialDevice):
                                            "probe", rtt_ns=t_ns - sent))
 
 
-def _factory(options: dict[str, Any], ctx: PluginContext) -> SerialTrigger:
-    return SerialTrigger(options, ctx)
-
-
 @hookimpl
 def register_triggers(register):
     register(
-        "serial-trigger", _factory,
+        "serial-trigger", SerialTrigger,
         options={
             **serial_options(115200),
             "ping_interval_s": Option(float, 1.0,
@@ -193,11 +189,5 @@ def register_triggers(register):
                                      "device-clock history the clock fit uses, in seconds"),
         },
         summary="trigger box over serial: GO cues and TTL edges on the host clock",
-        unavailable=_unavailable(),
+        unavailable=pyserial_missing(),
     )
-
-
-def _unavailable() -> str | None:
-    import importlib.util
-
-    return None if importlib.util.find_spec("serial") else "pyserial is not installed"
