@@ -132,14 +132,18 @@ class FingerPnP:
         out = Points3D(t_ns=keypoints.t_ns, seq=keypoints.seq)
         camera = pnp_common.camera_for(frame, self.camera, NAME)
         seen = pnp_common.confident(keypoints, HAND_LANDMARKS, self.options["min_confidence"])
+        candidates = self._palm_candidates(seen, camera)
+        if not candidates:
+            return out
+        # the camera rays through the digits' landmarks, the same for every palm candidate
+        rays = {joint: _ray(seen[joint], camera)
+                for _, bones in CHAINS for joint, _ in bones if joint in seen}
         best = None
-        for model, R, t, rms_px in self._palm_candidates(seen, camera):
-            placed, strain = self._place(model, R, t, rms_px, seen, keypoints, camera)
+        for model, R, t, rms_px in candidates:
+            placed, strain = self._place(model, R, t, rms_px, seen, rays, keypoints)
             score = (rms_px / self.options["tolerance_px"]) ** 2 + strain
             if best is None or score < best[0]:
                 best = (score, placed)
-        if best is None:
-            return out
         for name, (point, quality) in best[1].items():
             label = canonical_name(name)
             out.points[label] = Point3D(label, float(point[0]), float(point[1]),
@@ -162,7 +166,7 @@ class FingerPnP:
                     out.append((model, R, t, rms_px))
         return out
 
-    def _place(self, model, R, t, rms_px, seen, keypoints, camera):
+    def _place(self, model, R, t, rms_px, seen, rays, keypoints):
         """Seen palm points and digit joints for one palm pose, and how strained they were.
 
         Strain adds, per joint, how far the ray missed its bone (as a fraction of the bone)
@@ -183,9 +187,8 @@ class FingerPnP:
             for joint, length_mm in bones:
                 if joint not in seen:
                     break
-                ray = _ray(seen[joint], camera)
                 point, fit, beyond_deg = _on_ray_at(
-                    ray, previous, length_mm * self.options["hand_scale"], direction, inside)
+                    rays[joint], previous, length_mm * self.options["hand_scale"], direction, inside)
                 if point is None:
                     strain += 10.0
                     break
@@ -231,8 +234,8 @@ def _on_ray_at(ray: np.ndarray, previous: np.ndarray, length_mm: float, directio
         flexion = float(np.degrees(np.arctan2(bone @ inside, bone @ direction)))
         return max(lo - flexion, flexion - hi, 0.0), abs(flexion - FLEXION_PRIOR_DEG)
 
-    best = min(points, key=implausibility)
-    return best, fit, implausibility(best)[0]
+    (beyond_deg, _), best = min(((implausibility(p), p) for p in points), key=lambda c: c[0])
+    return best, fit, beyond_deg
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
