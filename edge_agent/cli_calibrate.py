@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import time
 from pathlib import Path
 from typing import Any
@@ -26,10 +25,12 @@ def calibrate() -> None:
 
 
 def parse_size(text: str, option: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text or "")
-    if not m or int(m.group(1)) < 1 or int(m.group(2)) < 1:
+    from .calibration.board import parse_pair
+
+    pair = parse_pair(text)
+    if pair is None or min(pair) < 1:
         fail_usage(f"{option} {text!r}: expected WxH with positive integers, e.g. 640x480")
-    return int(m.group(1)), int(m.group(2))
+    return pair
 
 
 def parse_floats(text: str, option: str, n: int | None = None) -> list[float]:

@@ -28,11 +28,20 @@ class BoardError(ValueError):
     """Bad board description or unusable images; the message is shown as is."""
 
 
+_PAIR = re.compile(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*")
+
+
+def parse_pair(text: str) -> tuple[int, int] | None:
+    """(a, b) from "AxB" (x, X or ×, spaces allowed), or None; also --image-size's parser."""
+    m = _PAIR.fullmatch(text or "")
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
 def parse_pattern(text: str) -> tuple[int, int]:
-    m = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text or "")
-    if not m or int(m.group(1)) < 2 or int(m.group(2)) < 2:
+    pair = parse_pair(text)
+    if pair is None or min(pair) < 2:
         raise BoardError(f"--pattern {text!r}: expected CxR with C, R >= 2, e.g. 9x6")
-    return int(m.group(1)), int(m.group(2))
+    return pair
 
 
 def aruco_dictionary(name: str) -> Any:
