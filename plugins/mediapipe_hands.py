@@ -23,31 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import cv2
-import numpy as np
 
 from edge_agent.hookspecs import hookimpl
-from edge_agent.plugins import Option
 from edge_agent.types import HAND_LANDMARKS, Frame, Keypoint2D, Keypoints2D, PluginError
 
-MEDIAPIPE_VERSION = "0.10.14"
-MODELS = {"lite": 0, "full": 1}
-HANDS = ("any", "left", "right")
-#: MediaPipe labels handedness as if the image were a mirrored selfie; our cameras are not
-#: mirrored, so its "Left" is the subject's right hand.
-_MEDIAPIPE_LABEL = {"left": "Right", "right": "Left"}
-_SIDE_OF_LABEL = {label: side for side, label in _MEDIAPIPE_LABEL.items()}
+from . import hand_common
 
-OPTIONS = {
-    "model": Option(str, "lite", "palm and landmark models: lite (fast, as onnx-hands) or full",
-                    choices=tuple(MODELS)),
-    "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; "
-                                   "false runs palm detection on every frame"),
-    "max_hands": Option(int, 2, "hands MediaPipe looks for; the detector reports one"),
-    "hand": Option(str, "any", "which hand to report: any (the largest), left or right "
-                               "(the subject's, camera image not mirrored)", choices=HANDS),
-    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
-    "min_tracking_confidence": Option(float, 0.5, "hand presence threshold in tracking mode"),
-}
+MEDIAPIPE_VERSION = "0.10.14"
+#: model option → mp.solutions.hands model_complexity
+_COMPLEXITY = {"lite": 0, "full": 1}
+OPTIONS = hand_common.OPTIONS
 
 
 def unavailable_reason() -> str | None:
@@ -77,11 +62,7 @@ class MediaPipeHands:
     """One `mp.solutions.hands.Hands` graph; reports one hand per frame."""
 
     def __init__(self, options: dict[str, Any], ctx: Any = None) -> None:
-        if options["max_hands"] < 1:
-            raise PluginError("mediapipe-hands: max_hands must be at least 1")
-        for key in ("min_detection_confidence", "min_tracking_confidence"):
-            if not 0.0 <= options[key] <= 1.0:
-                raise PluginError(f"mediapipe-hands: {key} must be within [0, 1]")
+        hand_common.check_options(options, "mediapipe-hands")
         reason = unavailable_reason()
         if reason:
             raise PluginError(f"mediapipe-hands: {reason}")
@@ -93,16 +74,14 @@ class MediaPipeHands:
         self._hands = mp_hands.Hands(
             static_image_mode=not options["tracking"],
             max_num_hands=options["max_hands"],
-            model_complexity=MODELS[options["model"]],
+            model_complexity=_COMPLEXITY[options["model"]],
             min_detection_confidence=options["min_detection_confidence"],
             min_tracking_confidence=options["min_tracking_confidence"],
         )
 
     def detect(self, frame: Frame) -> Keypoints2D:
         image = frame.image
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise PluginError(f"mediapipe-hands: expected an H×W×3 uint8 BGR image, got "
-                              f"{image.dtype} {image.shape}")
+        hand_common.check_image(image, "mediapipe-hands")
         rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         result = self._hands.process(rgb)
         hands = _hands_of(result, width=image.shape[1], height=image.shape[0])
@@ -112,7 +91,7 @@ class MediaPipeHands:
             return out
         out.points = chosen["points"]
         out.world_mm = chosen["world_mm"]
-        out.hand, out.hand_score = _SIDE_OF_LABEL[chosen["label"]], chosen["score"]
+        out.hand, out.hand_score = hand_common.SIDE_OF_LABEL[chosen["label"]], chosen["score"]
         return out
 
     def close(self) -> None:
@@ -140,23 +119,18 @@ def landmarks_to_points(normalised: list[tuple[float, float]], *, width: int,
                         height: int) -> dict[str, Keypoint2D]:
     """Normalised MediaPipe landmarks → pixel keypoints (centre-of-pixel convention).
 
-    MediaPipe extrapolates landmarks beyond the image border (a wrist cut off by the frame);
-    such a point gets confidence 0 so that estimators leave it out instead of trusting a
-    guess. The Solutions API exposes no per-landmark score, and every hand it returns has
-    passed its presence threshold, so points inside the image get confidence 1.
+    A point beyond the image gets confidence 0 (`hand_common.keypoints`). The Solutions API
+    exposes no per-landmark score, and every hand it returns has passed its presence
+    threshold, so points inside the image get confidence 1.
     """
-    points = {}
-    for name, (x, y) in zip(HAND_LANDMARKS, normalised):
-        u_px, v_px = x * width - 0.5, y * height - 0.5
-        inside = -0.5 <= u_px <= width - 0.5 and -0.5 <= v_px <= height - 0.5
-        points[name] = Keypoint2D(name, float(u_px), float(v_px), 1.0 if inside else 0.0)
-    return points
+    return hand_common.keypoints(((x * width, y * height) for x, y in normalised),
+                                 width=width, height=height, confidence=1.0)
 
 
 def pick_hand(hands: list[dict[str, Any]], which: str) -> dict[str, Any] | None:
     """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
     if which != "any":
-        hands = [h for h in hands if h["label"] == _MEDIAPIPE_LABEL[which]]
+        hands = [h for h in hands if hand_common.SIDE_OF_LABEL[h["label"]] == which]
     if not hands:
         return None
     return max(hands, key=lambda h: _bbox_area_px2(h["points"]))

@@ -31,30 +31,18 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import HAND_LANDMARKS, Frame, Keypoint2D, Keypoints2D, PluginError
+from edge_agent.types import HAND_LANDMARKS, Frame, Keypoints2D, PluginError
 
+from . import hand_common
 from . import onnx_hands_geometry as geo
+from .hand_common import MODELS
 
-MODELS = ("lite", "full")
-HANDS = ("any", "left", "right")
-#: MediaPipe's handedness model answers "is this the left hand of a mirrored image?"; in an
-#: unmirrored image that is the subject's right hand.
-_SIDE_OF_LEFT_SCORE = ("left", "right")  # (score < 0.5, score ≥ 0.5)
 #: hand_landmark_tracking_cpu.pbtxt: AssociationNormRectCalculator min_similarity_threshold
 _SAME_HAND_IOU = 0.5
 
 OPTIONS = {
-    "model": Option(str, "lite", "palm and landmark models: lite (fast) or full",
-                    choices=MODELS),
-    "max_hands": Option(int, 1, "hands tracked at once; the one reported is chosen by `hand`"),
-    "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; false "
-                                   "runs palm detection on every frame"),
-    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
-    "min_tracking_confidence": Option(float, 0.5, "hand presence threshold: below it the hand "
-                                                  "is dropped and palm detection runs again"),
+    **hand_common.OPTIONS,
     "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session"),
-    "hand": Option(str, "any", "which hand to report: any (the largest), left or right (the "
-                               "subject's, camera image not mirrored)", choices=HANDS),
 }
 
 
@@ -99,7 +87,8 @@ class Hand:
 
     @property
     def side(self) -> str:
-        return _SIDE_OF_LEFT_SCORE[self.left_score >= 0.5]
+        """The subject's hand (MediaPipe's label is for a mirrored image)."""
+        return hand_common.SIDE_OF_LABEL["Left" if self.left_score >= 0.5 else "Right"]
 
     @property
     def side_score(self) -> float:
@@ -152,18 +141,15 @@ class OnnxHands:
 
     def detect(self, frame: Frame) -> Keypoints2D:
         image = frame.image
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise PluginError(f"onnx-hands: expected an H×W×3 uint8 BGR image, got "
-                              f"{image.dtype} {image.shape}")
+        hand_common.check_image(image, "onnx-hands")
         hands = self.hands(image)
         out = Keypoints2D(t_ns=frame.t_ns, seq=frame.seq)
         chosen = pick_hand(hands, self.hand)
         if chosen is None:
             return out
         height, width = image.shape[:2]
-        for name, (u, v) in zip(HAND_LANDMARKS, (chosen.landmarks - 0.5).tolist()):
-            inside = -0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5
-            out.points[name] = Keypoint2D(name, u, v, chosen.presence if inside else 0.0)
+        out.points = hand_common.keypoints(chosen.landmarks.tolist(), width=width,
+                                           height=height, confidence=chosen.presence)
         out.world_mm = {name: tuple(p) for name, p in
                         zip(HAND_LANDMARKS, (chosen.world_m * 1e3).tolist())}
         out.hand, out.hand_score = chosen.side, chosen.side_score
@@ -256,10 +242,6 @@ def pick_hand(hands: list[Hand], which: str) -> Hand | None:
 
 
 def _check(options: dict[str, Any]) -> None:
-    if options["max_hands"] < 1:
-        raise PluginError("onnx-hands: max_hands must be at least 1")
+    hand_common.check_options(options, "onnx-hands")
     if options["intra_op_threads"] < 1:
         raise PluginError("onnx-hands: intra_op_threads must be at least 1")
-    for key in ("min_detection_confidence", "min_tracking_confidence"):
-        if not 0.0 <= options[key] <= 1.0:
-            raise PluginError(f"onnx-hands: {key} must be within [0, 1]")

@@ -78,7 +78,17 @@ def test_picks_the_asked_hand_mediapipe_labels_mirrored():
     assert mph.pick_hand([big_left_label], "left") is None
 
 
-@pytest.mark.parametrize("bad, message", [({"max_hands": 0}, "max_hands must be at least 1")])
+def test_takes_the_options_and_defaults_of_onnx_hands(provider):
+    from edge_agent_plugins import onnx_hands
+
+    assert provider.defaults() == {k: o.default for k, o in onnx_hands.OPTIONS.items()
+                                   if k != "intra_op_threads"}
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"max_hands": 0}, "max_hands must be at least 1"),
+    ({"min_tracking_confidence": -0.1}, "min_tracking_confidence must be within"),
+])
 def test_bad_options_are_plugin_errors(provider, bad, message):
     with pytest.raises(PluginError, match=message):
         mph.MediaPipeHands({**provider.defaults(), **bad}, None)
@@ -99,7 +109,8 @@ def _frame(name):
 def test_matches_the_recorded_mediapipe_landmarks(provider, model):
     ctx = PluginContext(config_dir=DATA, data_dir=DATA)
     for name, info in FIXTURES["images"].items():
-        det = provider.create({"model": model, "tracking": False}, ctx)
+        det = provider.create({"model": model, "tracking": False,
+                               "max_hands": FIXTURES["recorded_with"]["max_num_hands"]}, ctx)
         try:
             kp = det.detect(_frame(name))
         finally:

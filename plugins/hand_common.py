@@ -1,0 +1,72 @@
+"""What the `onnx-hands` and `mediapipe-hands` detectors share, so they swap by one config line.
+
+Both run MediaPipe Hands' models and report one hand per frame the same way: the same
+options with the same defaults and checks, the same BGR input, MediaPipe's continuous image
+coordinates turned into the core's pixel centres (DESIGN §4: `u_px = X - 0.5`, `X = x *
+width`), a landmark extrapolated beyond the image given confidence 0, and MediaPipe's
+mirrored handedness label turned into the subject's hand. A plugin-side module: the core
+never imports it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable
+
+import numpy as np
+
+from edge_agent.plugins import Option
+from edge_agent.types import HAND_LANDMARKS, Keypoint2D, PluginError
+
+MODELS = ("lite", "full")
+HANDS = ("any", "left", "right")
+
+#: MediaPipe labels handedness as if the image were a mirrored selfie; our cameras are not
+#: mirrored, so its "Left" is the subject's right hand. Label → the subject's hand.
+SIDE_OF_LABEL = {"Left": "right", "Right": "left"}
+
+#: The options both detectors take, with the same defaults.
+OPTIONS = {
+    "model": Option(str, "lite", "palm and landmark models: lite (fast) or full",
+                    choices=MODELS),
+    "max_hands": Option(int, 1, "hands looked for at once; the one reported is chosen by "
+                                "`hand`"),
+    "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; false "
+                                   "runs palm detection on every frame"),
+    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
+    "min_tracking_confidence": Option(float, 0.5, "hand presence threshold: below it the hand "
+                                                  "is dropped and palm detection runs again"),
+    "hand": Option(str, "any", "which hand to report: any (the largest), left or right (the "
+                               "subject's, camera image not mirrored)", choices=HANDS),
+}
+
+
+def check_options(options: dict[str, Any], owner: str) -> None:
+    """The range checks of the shared options (the Option types and choices are checked
+    by the host)."""
+    if options["max_hands"] < 1:
+        raise PluginError(f"{owner}: max_hands must be at least 1")
+    for key in ("min_detection_confidence", "min_tracking_confidence"):
+        if not 0.0 <= options[key] <= 1.0:
+            raise PluginError(f"{owner}: {key} must be within [0, 1]")
+
+
+def check_image(image: np.ndarray, owner: str) -> None:
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise PluginError(f"{owner}: expected an H×W×3 uint8 BGR image, got "
+                          f"{image.dtype} {image.shape}")
+
+
+def keypoints(landmarks: Iterable[tuple[float, float]], *, width: int, height: int,
+              confidence: float) -> dict[str, Keypoint2D]:
+    """The 21 landmarks, in MediaPipe's continuous image px, as the core's keypoints.
+
+    MediaPipe extrapolates landmarks beyond the image border (a wrist cut off by the frame);
+    such a point gets confidence 0 so that estimators leave it out instead of trusting a
+    guess. The others get `confidence`.
+    """
+    points = {}
+    for name, (x, y) in zip(HAND_LANDMARKS, landmarks):
+        u_px, v_px = float(x) - 0.5, float(y) - 0.5
+        inside = -0.5 <= u_px <= width - 0.5 and -0.5 <= v_px <= height - 0.5
+        points[name] = Keypoint2D(name, u_px, v_px, confidence if inside else 0.0)
+    return points
