@@ -40,9 +40,8 @@ def test_a_folded_conv_on_bgr_bytes_equals_the_original_on_normalised_rgb():
     folded = fold_pixel_input(conv_model(), input_name="input", scale=1 / 255,
                               reverse_channels=True)
     got = run(folded, bgr)[0]
+    # everywhere, the padded border included: zero padding means pixel value 0 in both
     assert np.abs(got - expected).max() < 1e-5
-    # the zero padding means pixel value 0 in both, so the borders agree as well as the middle
-    assert np.abs(got[..., 0, :] - expected[..., 0, :]).max() < 1e-5
 
 
 @pytest.mark.parametrize("kw, message", [

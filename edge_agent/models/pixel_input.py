@@ -6,7 +6,7 @@ reads the input (`W'[:, c] = W[:, 2 - c] / 255`): the model then takes the BGR p
 0–255, and the per-frame preprocessing shrinks to one copy from the crop into the tensor
 buffer. The result is the same function up to float rounding (checked against the unfolded
 model in the tests). Only a pure scale folds exactly: an offset would change what the zero
-padding of those convolutions stands for, so it is refused.
+padding of those convolutions stands for, so `fold_pixel_input` takes a scale and no offset.
 """
 
 from __future__ import annotations
