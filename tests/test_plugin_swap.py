@@ -84,7 +84,7 @@ def _raw(detector, estimator, host=None):
 
 def test_every_compatible_pair_parses_every_other_names_both(host):
     detectors, estimators = host.names("detector"), host.names("estimator")
-    assert {"brightest-spot", "color-markers", "mediapipe-hands"} <= set(detectors)
+    assert {"brightest-spot", "color-markers", "mediapipe-hands", "onnx-hands"} <= set(detectors)
     assert {"hand-pnp", "finger-pnp"} <= set(estimators)
     n_ok = 0
     for det, est in itertools.product(detectors, estimators):
@@ -99,14 +99,6 @@ def test_every_compatible_pair_parses_every_other_names_both(host):
                 config.parse(_raw(det, est, host), host)
             assert repr(det) in str(err.value) and repr(est) in str(err.value)
     assert n_ok >= 3
-
-
-def test_hand_detectors_swap_under_the_hand_estimators(host):
-    for det in ("mediapipe-hands", "onnx-hands"):
-        if det not in host.names("detector"):
-            continue
-        for est in ("hand-pnp", "finger-pnp"):
-            assert config.parse(_raw(det, est), host).detector.plugin == det
 
 
 def test_markers_cannot_feed_hand_pnp(host):
