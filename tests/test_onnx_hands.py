@@ -241,17 +241,6 @@ def test_hand_option_picks_the_subjects_side(provisioned):
     assert right.detect(Frame(cv2.flip(image, 1), 0, 0)).points
 
 
-def test_agrees_with_recorded_mediapipe_on_one_photo(still):
-    """A quick guard here; the full agreement test covers every photo and both models."""
-    fixtures = json.loads((HANDS / "mediapipe_fixtures.json").read_text())
-    ref = fixtures["images"]["hand_spread.jpg"]["hands"]["lite"][0]["landmarks"]
-    expected = np.array([[p["u_px"], p["v_px"]] for p in ref])
-    det = onnx_hands.OnnxHands(options(tracking=False))
-    kp = det.detect(Frame(photo("hand_spread.jpg"), 0, 0))
-    got = np.array([[kp.points[p["name"]].u_px, kp.points[p["name"]].v_px] for p in ref])
-    assert np.median(np.linalg.norm(got - expected, axis=1)) < 0.01 * size_px(expected)
-
-
 # -- tracking ---------------------------------------------------------------------------------
 
 
