@@ -22,7 +22,11 @@ from edge_agent.types import Frame, PluginContext
 DATA = Path(__file__).parent / "data" / "hands"
 FIXTURES = json.loads((DATA / "mediapipe_fixtures.json").read_text())
 IMAGES = FIXTURES["images"]
-MAX_MEDIAN_ERROR = 0.01  # of the hand's bounding-box size
+#: Median landmark error, as a fraction of the hand's bounding-box size. The spec (the issue's
+#: acceptance bound) is 1 %; measured are 0.009-0.14 % (full, hand_dark the worst), so a
+#: second, tighter bound guards against regressions the spec would let through.
+MAX_MEDIAN_ERROR = 0.01  # spec
+REGRESSION_MEDIAN_ERROR = 0.003  # regression guard, about twice the worst measured
 MAX_MEDIAN_WORLD_ERROR_MM = 5.0
 
 
@@ -69,9 +73,12 @@ def test_landmarks_agree_with_mediapipe(provider, model, name):
                     for lm in ref["landmarks"]])
     bbox_px = float(np.max(want.max(axis=0) - want.min(axis=0)))
     errors = np.linalg.norm(got - want, axis=1) / bbox_px
-    assert np.median(errors) <= MAX_MEDIAN_ERROR, (
-        f"{name} ({model}): median landmark error {np.median(errors):.2%} of the "
-        f"{bbox_px:.0f} px hand, worst {errors.max():.2%}")
+    what = (f"{name} ({model}): median landmark error {np.median(errors):.3%} of the "
+            f"{bbox_px:.0f} px hand, worst {errors.max():.2%}")
+    assert np.median(errors) <= MAX_MEDIAN_ERROR, f"{what}: beyond the 1 % spec"
+    assert np.median(errors) <= REGRESSION_MEDIAN_ERROR, (
+        f"{what}: within the spec but beyond the {REGRESSION_MEDIAN_ERROR:.1%} measured so "
+        f"far, a regression")
     assert kp.world_mm is not None
     world_want = np.array([[w["x_mm"], w["y_mm"], w["z_mm"]] for w in ref["world_mm"]])
     world_got = np.array([kp.world_mm[w["name"]] for w in ref["world_mm"]])
