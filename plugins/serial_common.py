@@ -168,8 +168,6 @@ class SerialDevice:
             return t
 
     def _run(self) -> None:
-        import serial
-
         ser = self._ser
         backoff = 0.1
         while not self._stop.is_set():
@@ -187,7 +185,7 @@ class SerialDevice:
                 self.log.warning("%s: device is back, recording resumes", self.source)
             try:
                 self._loop(ser)
-            except (serial.SerialException, OSError, DeviceLost, ProtocolError) as exc:
+            except (OSError, DeviceLost, ProtocolError) as exc:  # SerialException is an OSError
                 self._lost(ser, _reason(exc))
                 ser = None
             except Exception as exc:  # noqa: BLE001 - a parser bug must not end the recording

@@ -55,14 +55,12 @@ class SerialTrigger(SerialDevice):
 
     def send_go(self) -> None:
         """Ask the box to give the cue; the box answers with its own GO line (a `go` event)."""
-        import serial
-
         ser = self._ser
         if ser is None:
             raise PluginError(f"{self.source}: cannot send GO, the trigger box is disconnected")
         try:
             t = self._write(ser, b"GO\n")
-        except (OSError, serial.SerialException) as exc:
+        except OSError as exc:  # pyserial's SerialException is an OSError
             raise PluginError(f"{self.source}: cannot send GO: {exc}") from None
         self._stats["cues"] += 1
         self.ctx.emit_event(Event(kind="cue", t_ns=t, source=self.source,
