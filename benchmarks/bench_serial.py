@@ -23,6 +23,7 @@ of the clock fit (against a full Theil–Sen refit with scipy on the same pairs)
 from __future__ import annotations
 
 import argparse
+import functools
 import multiprocessing as mp
 import sys
 import tempfile
@@ -31,11 +32,13 @@ import time
 from pathlib import Path
 
 from edge_agent.clock import ClockFit
+from edge_agent.plugins import default_host
 from edge_agent.types import PluginContext
+from edge_agent_plugins.polhemus_liberty import BODY, HEADER
 
 RATE_HZ = 1000.0
 STATIONS = (1, 2, 3)
-RECORD_BYTES = 8 + 36
+RECORD_BYTES = HEADER + BODY.size
 
 
 def _emulator_child(conn, kind: str, port: str, options: dict) -> None:
@@ -82,6 +85,16 @@ def _ctx(events=None, samples=None) -> PluginContext:
                          emit_sample=(samples.append if samples is not None else None))
 
 
+@functools.cache
+def _host():
+    return default_host()
+
+
+def _device(kind: str, name: str, options: dict, ctx: PluginContext):
+    """A plugin device as the agent builds it: the plugin's defaults plus `options`."""
+    return _host().get(kind, name).create(options, ctx)
+
+
 def _percentiles(values: list[float]) -> dict[str, float]:
     v = sorted(values)
     if not v:
@@ -108,15 +121,12 @@ def phase(seconds: float, agent: bool, workdir: Path) -> dict:
     samples: list = []
     stop = threading.Event()
     if agent:
-        from edge_agent_plugins.polhemus_liberty import PolhemusLiberty
-        from edge_agent_plugins.serial_trigger import SerialTrigger
-
-        trig = SerialTrigger({"port": box.port, "baudrate": 115200, "reconnect_max_s": 1.0,
-                              "ping_interval_s": 1.0, "clock_window_s": 300.0}, _ctx(events))
-        track = PolhemusLiberty({"port": lib.port, "baudrate": 115200, "reconnect_max_s": 1.0,
-                                 "sensors": {str(s): f"s{s}" for s in STATIONS},
-                                 "frame_rate_hz": RATE_HZ, "clock_window_s": 300.0},
-                                _ctx(samples=samples))
+        trig = _device("trigger", "serial-trigger",
+                       {"port": box.port, "reconnect_max_s": 1.0}, _ctx(events))
+        track = _device("tracker", "polhemus-liberty",
+                        {"port": lib.port, "reconnect_max_s": 1.0, "frame_rate_hz": RATE_HZ,
+                         "sensors": {str(s): f"s{s}" for s in STATIONS}},
+                        _ctx(samples=samples))
         trig.start()
         track.start()
         since = time.monotonic_ns()
@@ -179,13 +189,10 @@ def phase(seconds: float, agent: bool, workdir: Path) -> dict:
 
 
 def aurora_phase(seconds: float, workdir: Path) -> dict:
-    from edge_agent_plugins.ndi_aurora import NdiAurora
-
     emu = Emulator("aurora", workdir / "aurora", drift_ppm=30.0)
     samples: list = []
-    dev = NdiAurora({"port": emu.port, "baudrate": 115200, "reconnect_max_s": 1.0,
-                     "sensors": {}, "frame_rate_hz": 40.0, "poll_interval_s": 0.005,
-                     "reply_timeout_s": 1.0, "clock_window_s": 300.0}, _ctx(samples=samples))
+    dev = _device("tracker", "ndi-aurora", {"port": emu.port, "reconnect_max_s": 1.0},
+                  _ctx(samples=samples))
     dev.start()
     time.sleep(seconds)
     dev.close()
