@@ -196,8 +196,8 @@ def write_trajectory(out: Path, rows: list, params: kin.KinematicsParams) -> Non
     arrays = {n: np.array([[p.x_mm, p.y_mm, p.z_mm] if p else [np.nan] * 3 for p in
                            (r[2][i] for r in rows)]) for i, n in enumerate(CLINICAL_POINTS)}
     k = kin.compute(t_s, arrays["thumb_tip"], arrays["index_tip"], arrays["wrist"], params)
-    aperture = _at(k.t_s, k.aperture_mm, t_s)
-    speed = _at(k.t_s, k.wrist_speed_mm_s, t_s)
+    aperture = kin.sample_at(k.t_s, k.aperture_mm, t_s, clamp=True)
+    speed = kin.sample_at(k.t_s, k.wrist_speed_mm_s, t_s, clamp=True)
     header = ["frame", "t_s"] + [f"{n}_{a}_mm" for n in CLINICAL_POINTS for a in "xyz"] + \
         ["aperture_mm", "wrist_speed_mm_s"]
     fmt = lambda v: "" if v is None or not np.isfinite(v) else f"{v:.3f}"
@@ -207,17 +207,6 @@ def write_trajectory(out: Path, rows: list, params: kin.KinematicsParams) -> Non
         for i, (frame, t, _) in enumerate(rows):
             pos = [fmt(arrays[n][i][a]) for n in CLINICAL_POINTS for a in range(3)]
             w.writerow([frame, f"{t:.6f}"] + pos + [fmt(aperture[i]), fmt(speed[i])])
-
-
-def _at(grid: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Values of a grid signal at times `t`; NaN where either neighbour is NaN."""
-    if len(grid) < 2:
-        return np.full(len(t), np.nan)
-    out = np.interp(t, grid, values)
-    idx = np.clip(np.searchsorted(grid, t), 1, len(grid) - 1)
-    bad = ~np.isfinite(values[idx]) | ~np.isfinite(values[idx - 1])
-    out[bad] = np.nan
-    return out
 
 
 # -- sessions / export ------------------------------------------------------------------------

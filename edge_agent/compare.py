@@ -80,7 +80,7 @@ def estimate_offset(cam: Series, em: Series, max_offset_s: float = 0.5, step_s: 
     """Offset maximising the correlation of wrist speed, refined to `step_s`."""
     best, best_r = 0.0, -np.inf
     for off in np.arange(-max_offset_s, max_offset_s + step_s / 2, step_s):
-        em_at = _interp(em.t_s, em.wrist_speed_mm_s, cam.t_s + off)
+        em_at = kin.sample_at(em.t_s, em.wrist_speed_mm_s, cam.t_s + off, clamp=False)
         ok = np.isfinite(em_at) & np.isfinite(cam.wrist_speed_mm_s)
         if ok.sum() < 10:
             continue
@@ -109,24 +109,12 @@ def compare(cam: Series, em: Series, offset_s: float | None = None) -> dict:
     if offset_s is None:
         offset_s = estimate_offset(cam, em)
     t_em = cam.t_s + offset_s
+    em_at = lambda x: kin.sample_at(em.t_s, x, t_em, clamp=False)  # noqa: E731
     return {
         "offset_s": offset_s,
-        "aperture_mm": agreement(cam.aperture_mm, _interp(em.t_s, em.aperture_mm, t_em)),
-        "wrist_speed_mm_s": agreement(cam.wrist_speed_mm_s,
-                                      _interp(em.t_s, em.wrist_speed_mm_s, t_em)),
+        "aperture_mm": agreement(cam.aperture_mm, em_at(em.aperture_mm)),
+        "wrist_speed_mm_s": agreement(cam.wrist_speed_mm_s, em_at(em.wrist_speed_mm_s)),
     }
-
-
-def _interp(t: np.ndarray, x: np.ndarray, at: np.ndarray) -> np.ndarray:
-    out = np.full(len(at), np.nan)
-    inside = (at >= t[0]) & (at <= t[-1])
-    if len(t) < 2 or not inside.any():
-        return out
-    idx = np.clip(np.searchsorted(t, at[inside]), 1, len(t) - 1)
-    vals = np.interp(at[inside], t, x)
-    vals[~np.isfinite(x[idx]) | ~np.isfinite(x[idx - 1])] = np.nan
-    out[inside] = vals
-    return out
 
 
 def _rows(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict[str, str]]]:

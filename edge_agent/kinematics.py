@@ -246,3 +246,22 @@ def sparc(speed: np.ndarray, fs_hz: float, cutoff_hz: float = 10.0, amp_threshol
     f, m = f[: above[-1] + 1], m[: above[-1] + 1]
     df = np.diff(f) / (f[-1] - f[0]) if f[-1] > f[0] else np.zeros(len(f) - 1)
     return float(-np.sum(np.sqrt(df**2 + np.diff(m) ** 2)))
+
+
+def sample_at(t_s: np.ndarray, x: np.ndarray, at_s: np.ndarray, *,
+              clamp: bool) -> np.ndarray:
+    """Signal `x(t_s)` read at times `at_s` by linear interpolation.
+
+    NaN where either neighbour is NaN (a gap stays a gap). Outside `t_s`: the end values when
+    `clamp` (a trajectory's last frame may fall just past the filtered grid), else NaN (a
+    comparison must not invent a reference where there is none).
+    """
+    out = np.full(len(at_s), np.nan)
+    if len(t_s) < 2:
+        return out
+    use = np.ones(len(at_s), bool) if clamp else (at_s >= t_s[0]) & (at_s <= t_s[-1])
+    idx = np.clip(np.searchsorted(t_s, at_s[use]), 1, len(t_s) - 1)
+    vals = np.interp(at_s[use], t_s, x)
+    vals[~np.isfinite(x[idx]) | ~np.isfinite(x[idx - 1])] = np.nan
+    out[use] = vals
+    return out
