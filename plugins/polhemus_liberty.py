@@ -35,6 +35,7 @@ from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSampl
 from .serial_common import DeviceLost, ProtocolError, SerialDevice, pyserial_missing, serial_options
 
 PREAMBLES = (b"LY", b"PA", b"LU")
+COMMANDS = (ord("C"), ord("P"))  # the command that made a record: continuous or single
 OUTPUT_LIST = "O*,9,11,2,7"
 BODY = struct.Struct("<II3f4f")  # frame count, distortion, x y z (cm), qw qx qy qz
 HEADER = 8
@@ -79,18 +80,19 @@ class LibertyParser:
     def _header_ok(self, at: int) -> bool | None:
         """Does a plausible header start at `at`? None when too few bytes to tell."""
         b = self._buf
+        n = len(b)
         if b[at:at + 2] not in PREAMBLES:
             return False
-        checks = (
-            (2, lambda v: 1 <= v <= 16 and (self.stations is None or v in self.stations)),
-            (3, lambda v: v in (ord("C"), ord("P"))),
-        )
-        for offset, ok in checks:
-            if at + offset >= len(b):
-                return None
-            if not ok(b[at + offset]):
-                return False
-        if at + HEADER > len(b):
+        if at + 2 >= n:
+            return None
+        station = b[at + 2]
+        if not 1 <= station <= 16 or (self.stations is not None and station not in self.stations):
+            return False
+        if at + 3 >= n:
+            return None
+        if b[at + 3] not in COMMANDS:
+            return False
+        if at + HEADER > n:
             return None
         return struct.unpack_from("<H", b, at + 6)[0] == BODY.size
 
@@ -99,7 +101,8 @@ class LibertyParser:
         self._reads.append((self._start + len(self._buf), t_ns))
         out: list[Record] = []
         while True:
-            start = self._find_preamble(0)
+            # Fast path: in a clean stream the buffer starts with the next record's preamble.
+            start = 0 if self._buf[:2] in PREAMBLES else self._find_preamble(0)
             if start < 0:
                 keep = 1 if self._buf[-1:] in (b"L", b"P") else 0
                 self._skip(len(self._buf) - keep, "garbage")
@@ -130,16 +133,23 @@ class LibertyParser:
         self._forget_reads()
         return out
 
-    def _find_preamble(self, frm: int) -> int:
-        hits = [i for i in (self._buf.find(p, frm) for p in PREAMBLES) if i >= 0]
-        return min(hits) if hits else -1
+    def _find_preamble(self, frm: int, before: int | None = None) -> int:
+        """Start of the first preamble at `frm` or later (and before `before`), else -1."""
+        b = self._buf
+        limit = len(b) if before is None else min(len(b), before + 1)
+        best = -1
+        for p in PREAMBLES:
+            i = b.find(p, frm, limit)
+            if i >= 0:
+                best, limit = i, i + 1  # another preamble only matters if it starts earlier
+        return best
 
     def _inner_header(self, end: int) -> int | None:
         """Offset of a plausible header inside the candidate record, 0 if none, None if unsure."""
         if self._buf[end:end + 2] in PREAMBLES and self._header_ok(end):
             return 0  # the next record starts exactly where this one should end
         at = 2
-        while (at := self._find_preamble(at)) >= 0 and at < end:
+        while (at := self._find_preamble(at, end)) >= 0:
             ok = self._header_ok(at)
             if ok:
                 return at
