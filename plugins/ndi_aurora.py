@@ -235,9 +235,6 @@ class NdiAurora(SerialDevice):
 
     # -- device ------------------------------------------------------------------------------
 
-    def _open(self, baudrate: int | None = None) -> Any:
-        return super()._open(9600)  # where a powered-up unit listens
-
     def _setup(self, ser: Any) -> None:
         self._probe(ser)
         if ser.baudrate != self.baudrate:

@@ -135,12 +135,12 @@ class SerialDevice:
 
     # -- machinery -------------------------------------------------------------------------
 
-    def _open(self, baudrate: int | None = None) -> Any:
+    def _open(self) -> Any:
         import serial
 
         ser = serial.Serial()
         ser.port = self.port
-        ser.baudrate = baudrate or self.baudrate
+        ser.baudrate = self.baudrate
         ser.timeout = READ_TIMEOUT_S
         ser.write_timeout = 2.0
         ser.rtscts = False
