@@ -501,14 +501,10 @@ def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
             source, detector, poses, say=say, wait_enter=None if non_interactive else wait_enter,
             rest_s=rest_s, tol_mm=rest_mm, tol_deg=rest_deg, step_timeout_s=step_timeout_s)
         n = collector.run(collect_mod.protocol_steps(planes, orientations), writer)
-    except collect_mod.CollectError as exc:
+    except (collect_mod.CollectError, SourceEnded, DeviceLost, PluginError, OSError) as exc:
         kept = f"; {writer.n} samples kept in {out}" if writer else ""
-        fail_runtime(f"{exc}{kept}")
-    except (SourceEnded, DeviceLost) as exc:
-        kept = f"; {writer.n} samples kept in {out}" if writer else ""
-        fail_runtime(f"source {src_provider.name} ended: {exc or type(exc).__name__}{kept}")
-    except (PluginError, OSError) as exc:
-        kept = f"; {writer.n} samples kept in {out}" if writer else ""
+        if isinstance(exc, (SourceEnded, DeviceLost)):
+            fail_runtime(f"source {src_provider.name} ended: {exc or type(exc).__name__}{kept}")
         fail_runtime(f"{exc}{kept}")
     finally:
         if writer is not None:
