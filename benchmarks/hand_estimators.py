@@ -1,12 +1,20 @@
 """Accuracy and per-frame cost of the hand estimators on random synthetic hands.
 
-    python benchmarks/hand_estimators.py [--hands 200] [--seed 5]
+    python benchmarks/hand_estimators.py [--hands 200] [--seed 5] [--rounds 7]
 
 Each hand is the adult model of tests/hand_synth.py with random thumb/index flexion, a random
 pose 350-750 mm from a 640×480 camera (f = 600 px), left and right hands alternating, and
 0.5 px landmark noise. hand-pnp also gets the network's world landmarks, with 1 mm of noise,
 since its accuracy rests on them. Prints error percentiles (mm) of the clinical points and the
-time per frame of each estimator as a ratio to hand-pnp measured in the same run.
+time per frame of each estimator, with its ratio to hand-pnp.
+
+Timing: the accuracy pass runs first and warms every estimator up (imports, OpenCV's first
+calls, caches); then `--rounds` timed rounds follow. In each, every hand goes to every
+estimator in turn (the order rotating from call to call) and each call is timed on its own,
+so load from other processes falls on all estimators alike. Printed per estimator: ms/frame
+as each hand's fastest call over the rounds, averaged over the hands (the figure least
+disturbed by a loaded machine), the median round's mean, the ratio of the first figure to
+hand-pnp's, and the range of the per-round ratios.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hands", type=int, default=200)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=7, help="timed rounds after the warm-up")
     args = ap.parse_args()
     host = PluginHost(strict=False)
     host.load_entrypoints()
@@ -63,19 +72,27 @@ def main() -> None:
                       "finger-pnp/hand": lambda i: known["left" if i % 2 else "right"]}
         data = list(scenes(args.hands, args.seed))
         frame = hs.frame()
-        times, errors = {}, {}
-        for name, pick in estimators.items():
+        errors = {}
+        for name, pick in estimators.items():  # the accuracy pass, also the warm-up
             errs = {p: [] for p in CLINICAL}
-            t0 = time.perf_counter()
             outs = [pick(i).estimate(kp, frame) for i, (kp, _) in enumerate(data)]
-            times[name] = (time.perf_counter() - t0) / len(data)
             for out, (_, truth) in zip(outs, data):
                 for p in CLINICAL:
                     q = out.points.get(p)
                     true = truth["index_finger_tip" if p == "index_tip" else p]
                     errs[p].append(np.nan if q is None else np.linalg.norm(q.as_array() - true))
             errors[name] = errs
-    base = times["hand-pnp"]
+        names = list(estimators)
+        times = {name: np.zeros((args.rounds, len(data))) for name in names}  # s per call
+        clock = time.perf_counter
+        for r in range(args.rounds):
+            for i, (kp, _) in enumerate(data):
+                k = (r * len(data) + i) % len(names)
+                for name in names[k:] + names[:k]:  # each hand by every estimator, in turn
+                    estimator = estimators[name](i)
+                    t0 = clock()
+                    estimator.estimate(kp, frame)
+                    times[name][r, i] = clock() - t0
     print(f"{args.hands} synthetic hands, 0.5 px landmark noise (hand-pnp: + 1 mm world-landmark "
           "noise; finger-pnp/hand: told which hand it is)")
     print(f"{'estimator':<16} {'point':<10} {'median':>7} {'p90':>7} {'p95':>7} {'max':>7} {'missing':>8}")
@@ -84,8 +101,18 @@ def main() -> None:
             e = np.array(e)
             print(f"{name:<16} {p:<10} {np.nanmedian(e):7.1f} {np.nanpercentile(e, 90):7.1f} "
                   f"{np.nanpercentile(e, 95):7.1f} {np.nanmax(e):7.1f} {int(np.isnan(e).sum()):8d}")
+
+    def best(t):  # each hand's least-disturbed call, averaged over the hands
+        return t.min(axis=0).mean()
+
+    base = times["hand-pnp"]
+    print(f"time per frame, {args.rounds} rounds after a warm-up, the estimators interleaved "
+          "hand by hand:")
     for name, t in times.items():
-        print(f"{name:<16} {t * 1e3:6.3f} ms/frame  ratio to hand-pnp {t / base:5.2f}")
+        per_round = t.sum(axis=1) / base.sum(axis=1)
+        print(f"{name:<16} {best(t) * 1e3:6.3f} ms/frame (median round "
+              f"{np.median(t.mean(axis=1)) * 1e3:6.3f})  ratio to hand-pnp "
+              f"{best(t) / best(base):5.2f} (rounds {per_round.min():5.2f}-{per_round.max():5.2f})")
 
 
 if __name__ == "__main__":
