@@ -538,7 +538,5 @@ def _plugin_table(host, kind: str, table: Any, label: str, where: str):
         choice = config_mod.plugin_table(table, kind, label, host, where)
     except config_mod.ConfigError as exc:
         fail_usage(str(exc))
-    provider = host.get(kind, choice.plugin)
-    if provider.unavailable:
-        fail_usage(f"{where}: [{label}] {kind} {choice.plugin!r} is unavailable: {provider.unavailable}")
-    return provider, choice.options
+    # an unavailable plugin is refused by Provider.create, where the callers report it
+    return host.get(kind, choice.plugin), choice.options
