@@ -6,18 +6,12 @@ import numpy as np
 import pytest
 
 import hand_synth as hs
-from edge_agent.plugins import PluginHost
 from edge_agent.types import PluginContext, PluginError
 
 GRASP = {"thumb": (15, 20, 15), "index_finger": (25, 35, 20)}
 
 
-@pytest.fixture(scope="module")
-def provider():
-    host = PluginHost(strict=False)
-    host.load_entrypoints()
-    assert [f for f in host.failures if f.name == "finger-pnp"] == []
-    return host.get("estimator", "finger-pnp")
+PROVIDER = ("estimator", "finger-pnp")  # the conftest's `provider` fixture
 
 
 def make(provider, tmp_path, **options):

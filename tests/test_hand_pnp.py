@@ -6,16 +6,10 @@ import numpy as np
 import pytest
 
 import hand_synth as hs
-from edge_agent.plugins import PluginHost
 from edge_agent.types import PluginContext, PluginError
 
 
-@pytest.fixture(scope="module")
-def provider():
-    host = PluginHost(strict=False)
-    host.load_entrypoints()
-    assert [f for f in host.failures if f.name == "hand-pnp"] == []
-    return host.get("estimator", "hand-pnp")
+PROVIDER = ("estimator", "hand-pnp")  # the conftest's `provider` fixture
 
 
 def make(provider, tmp_path, **options):

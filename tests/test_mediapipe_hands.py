@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from edge_agent.plugins import PluginHost, PluginUnavailable
+from edge_agent.plugins import PluginUnavailable
 from edge_agent.types import HAND_LANDMARKS, Frame, PluginContext, PluginError
 from edge_agent_plugins import mediapipe_hands as mph
 
@@ -25,12 +25,7 @@ HAVE_MEDIAPIPE = mph.unavailable_reason() is None
 needs_mediapipe = pytest.mark.skipif(not HAVE_MEDIAPIPE, reason="mediapipe is not installed")
 
 
-@pytest.fixture(scope="module")
-def provider():
-    host = PluginHost(strict=False)
-    host.load_entrypoints()
-    assert [f for f in host.failures if f.name == "mediapipe-hands"] == []
-    return host.get("detector", "mediapipe-hands")
+PROVIDER = ("detector", "mediapipe-hands")  # the conftest's `provider` fixture
 
 
 def test_registers_its_features_and_availability(provider):

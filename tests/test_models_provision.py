@@ -14,15 +14,6 @@ from edge_agent import cli_models, models
 from edge_agent.models import provision as prov
 
 
-@pytest.fixture(scope="module")
-def originals():
-    try:
-        paths = {name: models.model_path(name) for name in prov.SOURCES}
-    except models.ModelMissing as exc:
-        pytest.skip(f"models not provisioned on this machine ({exc})")
-    return {name: p.read_bytes() for name, p in paths.items()}
-
-
 def make_wheel(path, members):
     with zipfile.ZipFile(path, "w") as z:
         z.writestr("mediapipe/__init__.py", "")
@@ -36,9 +27,9 @@ def run(*args):
     return CliRunner().invoke(cli_models.cli, list(map(str, args)), catch_exceptions=False)
 
 
-def test_provision_from_wheel_is_complete_then_idempotent_then_repairs(originals, tmp_path,
-                                                                       monkeypatch):
-    wheel = make_wheel(tmp_path / "mediapipe-0.10.21-py3-none-any.whl", originals)
+def test_provision_from_wheel_is_complete_then_idempotent_then_repairs(
+        tflite_originals, tmp_path, monkeypatch):
+    wheel = make_wheel(tmp_path / "mediapipe-0.10.21-py3-none-any.whl", tflite_originals)
     out = tmp_path / "models"
     first = prov.provision(directory=out, from_wheel=wheel)
     assert not first.up_to_date
@@ -68,9 +59,9 @@ def test_provision_from_wheel_is_complete_then_idempotent_then_repairs(originals
     assert repaired.files == first.files  # the conversion is deterministic
 
 
-def test_a_tampered_model_is_refused_with_both_hashes(originals, tmp_path):
-    bad = dict(originals)
-    data = originals["hand_landmark_lite.tflite"]
+def test_a_tampered_model_is_refused_with_both_hashes(tflite_originals, tmp_path):
+    bad = dict(tflite_originals)
+    data = tflite_originals["hand_landmark_lite.tflite"]
     bad["hand_landmark_lite.tflite"] = data[:100] + bytes([data[100] ^ 1]) + data[101:]
     wheel = make_wheel(tmp_path / "tampered.whl", bad)
     with pytest.raises(prov.ProvisionError) as err:

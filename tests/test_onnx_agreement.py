@@ -16,7 +16,6 @@ import cv2
 import numpy as np
 import pytest
 
-from edge_agent.plugins import PluginHost
 from edge_agent.types import Frame, PluginContext
 
 DATA = Path(__file__).parent / "data" / "hands"
@@ -30,16 +29,7 @@ REGRESSION_MEDIAN_ERROR = 0.003  # regression guard, about twice the worst measu
 MAX_MEDIAN_WORLD_ERROR_MM = 5.0
 
 
-@pytest.fixture(scope="module")
-def provider():
-    host = PluginHost(strict=False)
-    host.load_entrypoints()
-    if "onnx-hands" not in host.names("detector"):
-        pytest.fail(f"no onnx-hands detector is registered (load failures: {host.failures})")
-    p = host.get("detector", "onnx-hands")
-    if not p.available:
-        pytest.fail(f"onnx-hands is unavailable: {p.unavailable}")
-    return p
+PROVIDER = ("detector", "onnx-hands")  # the conftest's `provider` fixture
 
 
 def test_fixtures_belong_to_these_photos():
@@ -52,6 +42,8 @@ def test_fixtures_belong_to_these_photos():
 
 
 def _detect(provider, model, name):
+    if not provider.available:
+        pytest.fail(f"onnx-hands is unavailable: {provider.unavailable}")
     ctx = PluginContext(config_dir=DATA, data_dir=DATA)
     det = provider.create({"model": model, "tracking": False, "max_hands": 2}, ctx)
     try:

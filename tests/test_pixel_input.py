@@ -54,20 +54,12 @@ def test_a_model_the_fold_does_not_fit_is_refused(kw, message):
                          reverse_channels=True)
 
 
-@pytest.fixture(scope="module")
-def real_models():
-    try:
-        return {n: models.model_path(n).read_bytes() for n in SOURCES}
-    except models.ModelMissing as exc:
-        pytest.skip(f"models not provisioned on this machine ({exc})")
-
-
 @pytest.mark.parametrize("name", sorted(SOURCES))
-def test_the_provisioned_models_are_the_converted_ones_taking_pixels(real_models, name):
+def test_the_provisioned_models_are_the_converted_ones_taking_pixels(tflite_originals, name):
     stem = name.removesuffix(".tflite")
     family = stem.rsplit("_", 1)[0]
     size = 192 if family == "palm_detection" else 224
-    converted = convert(real_models[name], output_names=OUTPUT_NAMES[family],
+    converted = convert(tflite_originals[name], output_names=OUTPUT_NAMES[family],
                         input_names=["input"], graph_name=stem, input_layout=INPUT_LAYOUT)
     provisioned = ort.InferenceSession(str(models.model_path(f"{stem}.onnx")),
                                        providers=["CPUExecutionProvider"])

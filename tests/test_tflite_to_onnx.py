@@ -16,7 +16,6 @@ import onnxruntime as ort
 import pytest
 import tflite
 
-from edge_agent import models
 from edge_agent.models.provision import INPUT_LAYOUT, OUTPUT_NAMES, SOURCES
 from edge_agent.models.tflite_to_onnx import UnsupportedModel, convert
 
@@ -53,14 +52,6 @@ def assert_same(data: bytes, x: np.ndarray, **kw) -> None:
 # -- the real models -------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def real_models():
-    try:
-        return {n: models.model_path(n).read_bytes() for n in SOURCES}
-    except models.ModelMissing as exc:
-        pytest.skip(f"models not provisioned on this machine ({exc})")
-
-
 def real_inputs(size: int) -> list[np.ndarray]:
     rng = np.random.default_rng(size)
     xs = [rng.random((1, size, size, 3), dtype=np.float32),
@@ -74,8 +65,8 @@ def real_inputs(size: int) -> list[np.ndarray]:
 
 
 @pytest.mark.parametrize("name", sorted(SOURCES))
-def test_real_models_match_tflite(real_models, name):
-    data = real_models[name]
+def test_real_models_match_tflite(tflite_originals, name):
+    data = tflite_originals[name]
     family = name.removesuffix(".tflite").rsplit("_", 1)[0]
     size = 192 if family == "palm_detection" else 224
     xs = real_inputs(size)
