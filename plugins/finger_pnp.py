@@ -67,8 +67,8 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import (HAND_LANDMARKS, Frame, Keypoints2D, PluginContext, PluginError,
-                              Point3D, Points3D, canonical_name)
+from edge_agent.types import (HAND_LANDMARKS, Frame, Keypoints2D, PluginContext, Point3D,
+                              Points3D, canonical_name)
 
 from . import pnp_common
 
@@ -95,16 +95,12 @@ FLEXION_RANGE_DEG = (-20.0, 110.0)
 FLEXION_PRIOR_DEG = 30.0
 
 OPTIONS = {
-    "calibration": Option(str, "", "camera calibration JSON (relative to the config file); "
-                                   "empty: use the intrinsics the source gives"),
+    **pnp_common.COMMON_OPTIONS,  # finger-pnp's pose fit is the palm's
     "hand_scale": Option(float, 1.0, f"subject's hand length / {HAND_LENGTH_MM:.0f} mm "
                                      "(wrist crease to middle fingertip)"),
     "hand": Option(str, "any", "the hand being tested: right, left, or any (both are tried; "
                                "a flat palm seen from afar can fit either, see docs)",
                    choices=("any", "right", "left")),
-    "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
-    "tolerance_px": Option(float, 4.0, "palm RMS reprojection error at which quality halves"),
-    "max_rms_px": Option(float, 15.0, "give no points when the palm fit is worse than this"),
 }
 
 
@@ -118,9 +114,8 @@ def register_estimators(register):
 
 class FingerPnP:
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
-        pnp_common.check_positive(options, ("hand_scale", "tolerance_px", "max_rms_px"), NAME)
-        if not 0.0 <= options["min_confidence"] <= 1.0:
-            raise PluginError(f"{NAME}: min_confidence must be within [0, 1]")
+        pnp_common.check_common(options, NAME)
+        pnp_common.check_positive(options, ("hand_scale",), NAME)
         self.options = options
         self.camera = pnp_common.load_calibration(options["calibration"], ctx, NAME)
         scale = options["hand_scale"]

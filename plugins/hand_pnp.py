@@ -34,13 +34,9 @@ from . import pnp_common
 NAME = "hand-pnp"
 
 OPTIONS = {
-    "calibration": Option(str, "", "camera calibration JSON (relative to the config file); "
-                                   "empty: use the intrinsics the source gives"),
-    "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
+    **pnp_common.COMMON_OPTIONS,
     "min_points": Option(int, 8, "fewest usable landmarks to attempt a pose"),
     "outlier_px": Option(float, 12.0, "landmarks reprojecting further than this are dropped"),
-    "tolerance_px": Option(float, 4.0, "RMS reprojection error at which quality halves"),
-    "max_rms_px": Option(float, 15.0, "give no points when the fit is worse than this"),
 }
 
 
@@ -54,9 +50,8 @@ def register_estimators(register):
 
 class HandPnP:
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
-        pnp_common.check_positive(options, ("outlier_px", "tolerance_px", "max_rms_px"), NAME)
-        if not 0.0 <= options["min_confidence"] <= 1.0:
-            raise PluginError(f"{NAME}: min_confidence must be within [0, 1]")
+        pnp_common.check_common(options, NAME)
+        pnp_common.check_positive(options, ("outlier_px",), NAME)
         if options["min_points"] < 6:
             raise PluginError(f"{NAME}: min_points must be at least 6 (a rigid pose from fewer "
                               "landmarks is not reliable)")

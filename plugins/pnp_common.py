@@ -15,7 +15,19 @@ from typing import Any
 import cv2
 import numpy as np
 
+from edge_agent.plugins import Option
 from edge_agent.types import Frame, Keypoints2D, PluginContext, PluginError
+
+#: The options both estimators take, with the same meaning and defaults; `check_common`
+#: checks them.
+COMMON_OPTIONS = {
+    "calibration": Option(str, "", "camera calibration JSON (relative to the config file); "
+                                   "empty: use the intrinsics the source gives"),
+    "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
+    "tolerance_px": Option(float, 4.0, "RMS reprojection error of the pose fit at which "
+                                       "quality halves"),
+    "max_rms_px": Option(float, 15.0, "give no points when the pose fit is worse than this"),
+}
 
 
 @dataclass(frozen=True)
@@ -165,3 +177,10 @@ def check_positive(options: dict[str, Any], keys: tuple[str, ...], owner: str) -
     for key in keys:
         if not options[key] > 0:
             raise PluginError(f"{owner}: {key} must be positive, not {options[key]!r}")
+
+
+def check_common(options: dict[str, Any], owner: str) -> None:
+    """The range checks of `COMMON_OPTIONS`."""
+    check_positive(options, ("tolerance_px", "max_rms_px"), owner)
+    if not 0.0 <= options["min_confidence"] <= 1.0:
+        raise PluginError(f"{owner}: min_confidence must be within [0, 1]")
