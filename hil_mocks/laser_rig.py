@@ -61,13 +61,12 @@ class LaserRig:
     def _advance(self, now_ns: int) -> None:
         if self._phase == "hold":
             if (now_ns - self._since_ns) / 1e9 >= self.hold_s and self._frames >= self.hold_frames:
-                self._phase, self._since_ns = "move", now_ns
+                # after the last hold there is nowhere to move to: the protocol is done
+                last = self._index + 1 >= len(self.holds)
+                self._phase, self._since_ns = ("done" if last else "move"), now_ns
         elif self._phase == "move" and (now_ns - self._since_ns) / 1e9 >= self.move_s:
-            if self._index + 1 < len(self.holds):
-                self._index += 1
-                self._phase, self._since_ns, self._frames = "hold", now_ns, 0
-            else:
-                self._phase, self._since_ns = "done", now_ns
+            self._index += 1
+            self._phase, self._since_ns, self._frames = "hold", now_ns, 0
 
     def pose_at(self, t_ns: int) -> tuple[int, np.ndarray, np.ndarray]:
         """(plane, R_BE, p_BE) at host time t_ns: holding, or moving linearly to the next."""
@@ -78,7 +77,7 @@ class LaserRig:
             if self._phase != "move":
                 return k, R, p
             f = min(1.0, (t_ns - self._since_ns) / 1e9 / self.move_s)
-        k2, R2, p2 = self.holds[self._index + 1]
+            k2, R2, p2 = self.holds[self._index + 1]
         return (k, R if f < 0.5 else R2, p + f * (p2 - p))
 
     def frame_shown(self, t_ns: int) -> None:
