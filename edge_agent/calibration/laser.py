@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
 
 # Layout of the full parameter vector.
 I_FU, I_FV, I_AC, I_U0, I_V0 = 0, 1, 2, 3, 4
@@ -453,6 +452,14 @@ def _fit_homographies(groups: list[_GroupMap], data: list[tuple[np.ndarray, np.n
     return np.concatenate(out)
 
 
+def _least_squares(*args, **kwargs):
+    """scipy's least_squares, imported on first use: scipy.optimize takes about half a second
+    to import, which every CLI command would pay (the calibrate commands register at start)."""
+    from scipy.optimize import least_squares
+
+    return least_squares(*args, **kwargs)
+
+
 def _refine_beam(samples: LaserSamples, groups: list[_GroupMap], d0: np.ndarray) -> np.ndarray:
     """The beam direction that makes every group's spots a 2D homography of the tool
     positions projected along the beam (two parameters in the tangent plane of d0)."""
@@ -465,8 +472,8 @@ def _refine_beam(samples: LaserSamples, groups: list[_GroupMap], d0: np.ndarray)
         d = d0 + z[0] * e1 + z[1] * e2
         return d / np.linalg.norm(d)
 
-    sol = least_squares(lambda z: _fit_homographies(groups, data, direction(z)), np.zeros(2),
-                        method="lm", x_scale=1e-2, xtol=1e-10, ftol=1e-10)
+    sol = _least_squares(lambda z: _fit_homographies(groups, data, direction(z)), np.zeros(2),
+                         method="lm", x_scale=1e-2, xtol=1e-10, ftol=1e-10)
     d = direction(sol.x)
     _fit_homographies(groups, data, d)  # leave every group's homography fitted at d
     return d
@@ -734,8 +741,8 @@ def refine(samples: LaserSamples, x0: np.ndarray, free: np.ndarray) -> tuple[np.
         return _complex_step_jacobian(batch_res, full(z), free)
 
     with np.errstate(all="ignore"):
-        sol = least_squares(res, x0[free], jac=jac, method="lm", x_scale="jac",
-                            ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=100)
+        sol = _least_squares(res, x0[free], jac=jac, method="lm", x_scale="jac",
+                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=100)
     return full(sol.x), bool(sol.success) and bool(np.all(np.isfinite(sol.x)))
 
 
