@@ -54,7 +54,7 @@ class Option:
             names = " or ".join(t.__name__ for t in types)
             return f"{name}: expected {names}, got {type(value).__name__} {value!r}"
         if self.choices is not None and value not in self.choices:
-            return (f"{name} must be one of {', '.join(map(str, self.choices))}, "
+            return (f"{name} must be one of {', '.join(map(repr, self.choices))}, "
                     f"not {value!r}")
         return None
 

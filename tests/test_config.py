@@ -59,7 +59,7 @@ def test_wrong_option_type(tmp_path, host):
 
 def test_an_enumerated_option_lists_its_choices(tmp_path, host):
     text = BASE.replace('[detector]\nplugin = "truth"', '[detector]\nplugin = "truth"\nmode = "fast"')
-    with pytest.raises(ConfigError, match=r"\[detector\] mode must be one of exact, rough, not 'fast'"):
+    with pytest.raises(ConfigError, match=r"\[detector\] mode must be one of 'exact', 'rough', not 'fast'"):
         config_mod.load(write(tmp_path, text), host)
 
 

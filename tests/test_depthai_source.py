@@ -232,7 +232,7 @@ def test_bad_options_are_plugin_errors(bad, message):
 
 
 def test_socket_and_emulation_are_enumerated_options():
-    assert "socket must be one of CAM_A" in ds.OPTIONS["socket"].problem("socket", "CAM_Z")
+    assert "socket must be one of 'CAM_A'" in ds.OPTIONS["socket"].problem("socket", "CAM_Z")
     assert "emulate must be one of" in ds.OPTIONS["emulate"].problem("emulate", "sim")
 
 

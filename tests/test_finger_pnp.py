@@ -115,7 +115,7 @@ def test_quality_drops_along_the_chain_and_with_noise(provider, tmp_path):
 
 def test_bad_options_and_missing_calibration(provider, tmp_path):
     ctx = PluginContext(config_dir=tmp_path, data_dir=tmp_path)
-    with pytest.raises(PluginError, match="finger-pnp: hand must be one of any, right, left"):
+    with pytest.raises(PluginError, match="finger-pnp: hand must be one of 'any', 'right', 'left'"):
         provider.create({"hand": "both"}, ctx)
     with pytest.raises(PluginError, match="hand_scale must be positive"):
         provider.create({"hand_scale": 0.0}, ctx)

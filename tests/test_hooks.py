@@ -65,7 +65,7 @@ def test_option_types_and_choices_are_checked_on_create():
         "cam", _Thing, options={"mode": Option(str, "a", choices=("a", "b")), "n": Option(int, 1)}))
     p = host.get("source", "cam")
     assert p.create({"mode": "b"}, None).options == {"mode": "b", "n": 1}
-    with pytest.raises(PluginError, match="cam: mode must be one of a, b, not 'c'"):
+    with pytest.raises(PluginError, match="cam: mode must be one of 'a', 'b', not 'c'"):
         p.create({"mode": "c"}, None)
     with pytest.raises(PluginError, match="cam: n: expected int, got str"):
         p.create({"n": "2"}, None)

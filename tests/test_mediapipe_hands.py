@@ -90,8 +90,8 @@ def test_bad_options_are_plugin_errors(provider, bad, message):
 
 
 def test_model_and_hand_are_enumerated_options(provider):
-    assert "model must be one of lite, full" in provider.options["model"].problem("model", "huge")
-    assert "hand must be one of any, left, right" in provider.options["hand"].problem("hand", "both")
+    assert "model must be one of 'lite', 'full'" in provider.options["model"].problem("model", "huge")
+    assert "hand must be one of 'any', 'left', 'right'" in provider.options["hand"].problem("hand", "both")
 
 
 def _frame(name):

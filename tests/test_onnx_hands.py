@@ -159,8 +159,8 @@ def test_bad_options_are_named(bad, message):
 
 
 def test_model_and_hand_are_enumerated_options():
-    assert "model must be one of lite, full" in onnx_hands.OPTIONS["model"].problem("model", "heavy")
-    assert "hand must be one of any, left, right" in onnx_hands.OPTIONS["hand"].problem("hand", "both")
+    assert "model must be one of 'lite', 'full'" in onnx_hands.OPTIONS["model"].problem("model", "heavy")
+    assert "hand must be one of 'any', 'left', 'right'" in onnx_hands.OPTIONS["hand"].problem("hand", "both")
 
 
 # -- real photos ------------------------------------------------------------------------------

@@ -310,7 +310,7 @@ def test_bad_options_are_plugin_errors(bad, message):
 
 
 def test_emulate_is_an_enumerated_option():
-    assert "emulate must be one of , fake, not 'replay'" in vs.OPTIONS["emulate"].problem("emulate", "replay")
+    assert "emulate must be one of '', 'fake', not 'replay'" in vs.OPTIONS["emulate"].problem("emulate", "replay")
 
 
 def test_emulated_webcam_through_the_plugin_host(host):
