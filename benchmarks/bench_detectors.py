@@ -1,8 +1,10 @@
 """Detector latency at 640×480: onnx-hands (lite/full × every-frame/tracking), MediaPipe, markers.
 
-All detectors see the same frames in the same run: a real hand photo (640×480, from Debian's
-opencv-doc, see tests/data/hands/README.md) sliding and turning slowly across the frame, so
-tracking has something to follow. Rounds are interleaved (each detector runs the whole clip
+The hand detectors see the same frames in the same run: a real hand photo (640×480, from
+Debian's opencv-doc, see tests/data/hands/README.md) sliding and turning slowly across the
+frame, so tracking has something to follow. `color-markers` sees what it is for, the
+synthetic marker scene of `hil_mocks` through a reach at the same size (on the hand photo it
+would time the path that finds nothing). Rounds are interleaved (each detector runs the whole clip
 once per round, in turn) so that load from other processes spreads over all of them.
 
 Each frame is rendered just before it is timed, as a source hands over a frame it has just
@@ -65,6 +67,22 @@ class Clip:
     def frame(self, i: int) -> np.ndarray:
         """Frame `i`: freshly rendered, or read back from the pre-rendered clip."""
         return self._frames[i] if self._frames is not None else self.render(i)
+
+
+class MarkerClip(Clip):
+    """`n` frames of the synthetic marker scene over one reach, for `color-markers`."""
+
+    def __init__(self, n: int, *, prerender: bool = False) -> None:
+        from hil_mocks.synthetic_scene import Scenario
+
+        self.scene = Scenario(n_trials=1)
+        trial = self.scene.trials[0]
+        self.times_s = np.linspace(trial.go_s - 0.5, trial.end_s, n)
+        self.n = n
+        self._frames = [self.render(i) for i in range(n)] if prerender else None
+
+    def render(self, i: int) -> np.ndarray:
+        return self.scene.render(float(self.times_s[i]), WIDTH, HEIGHT)
 
 
 def thread_suffix(n: int, threads: list[int]) -> str:
@@ -142,6 +160,7 @@ def main() -> None:
     host = default_host()
     ctx = PluginContext(config_dir=Path.cwd(), data_dir=Path.cwd())
     frames = Clip(args.frames, prerender=args.cold_frames)
+    marker_frames = MarkerClip(args.frames, prerender=args.cold_frames)
     runs, notes = {}, []
     for label, plugin, options in configs(threads):
         try:
@@ -160,14 +179,15 @@ def main() -> None:
                          "detector": LandmarkModelAlone(), "ms": [], "found": 0, "cpu_s": 0.0}
 
     for run in runs.values():  # warm-up: first inference allocates, first frame detects
+        run["clip"] = marker_frames if run["plugin"] == "color-markers" else frames
         for i in range(5):
-            run["detector"].detect(Frame(image=frames.frame(i), t_ns=0, seq=0))
+            run["detector"].detect(Frame(image=run["clip"].frame(i), t_ns=0, seq=0))
         run["palm_runs0"] = getattr(run["detector"], "palm_runs", 0)
     for _ in range(args.rounds):
         for run in runs.values():
             det = run["detector"]
             for i in range(len(frames)):
-                image = frames.frame(i)
+                image = run["clip"].frame(i)
                 cpu0, t0 = time.process_time_ns(), time.perf_counter_ns()
                 kp = det.detect(Frame(image=image, t_ns=t0, seq=i))
                 run["ms"].append((time.perf_counter_ns() - t0) / 1e6)
