@@ -137,7 +137,7 @@ def phase(seconds: float, agent: bool, workdir: Path) -> dict:
         received = {e.seq: e.t_ns for e in events if e.kind == "ttl"}
         n_samples = len(samples)
         stats = {"trigger": trig.stats, "liberty": track.stats,
-                 "drift_ppm": trig.fit.drift_ppm}
+                 "drift_ppm": trig.clock.fit.drift_ppm}
     else:
         import serial
 

@@ -33,12 +33,12 @@ import struct
 import time
 from typing import Any
 
-from edge_agent.clock import ClockFit, Unwrapper
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
+from edge_agent.types import PluginContext, PluginError, TrackerSample
 
-from .serial_common import DeviceLost, ProtocolError, SerialDevice, pyserial_missing, serial_options
+from .serial_common import (DeviceClock, DeviceLost, ProtocolError, SerialDevice,
+                            clock_window_option, pyserial_missing, serial_options)
 
 COMM_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",
               921600: "6", 1228739: "7", 230400: "A"}
@@ -139,8 +139,7 @@ class NdiAurora(SerialDevice):
         if self.frame_rate_hz <= 0 or self.poll_interval_s < 0 or self.reply_timeout_s <= 0:
             raise PluginError(f"{self.source}: frame_rate_hz and reply_timeout_s must be "
                               "positive, poll_interval_s not negative")
-        self.fit = ClockFit(1e9 / self.frame_rate_hz, window_s=options["clock_window_s"])
-        self.unwrapper = Unwrapper(32, self.frame_rate_hz)
+        self.clock = DeviceClock(self, self.frame_rate_hz, options["clock_window_s"])
         self.handles: list[str] = []
         self._last_frame: dict[int, int] = {}
         self._newest = -1
@@ -261,11 +260,6 @@ class NdiAurora(SerialDevice):
             except ProtocolError as exc:
                 self.log.info("%s: %s on close: %s", self.source, command, exc)
 
-    def _on_reconnect(self) -> None:
-        # A unit that lost power restarts its frame counter: a new clock.
-        self.fit.reset()
-        self.unwrapper.reset()
-
     def _loop(self, ser: Any) -> None:
         silent = 0
         frame_s = 1.0 / self.frame_rate_hz
@@ -354,7 +348,7 @@ class NdiAurora(SerialDevice):
         if not frames:
             return
         base = max(frames)
-        newest = self.unwrapper.unwrap(base, bound_ns)
+        newest = self.clock.unwrap(base, bound_ns)
         if newest <= self._newest:
             self._stats["repeated_replies"] += 1  # polled faster than the frame rate: expected
             return
@@ -362,8 +356,7 @@ class NdiAurora(SerialDevice):
             self.fault("missed_frames", f"{self._newest} -> {newest}", n=newest - self._newest - 1)
         self._newest = newest
         self._stats["frames"] += 1
-        self.fit.add(newest, bound_ns)
-        self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(newest), bound_ns, "read"))
+        self.clock.read(newest, bound_ns)
         for handle, status, transform, port_status, frame in handles:
             if frame is None:
                 continue
@@ -372,7 +365,7 @@ class NdiAurora(SerialDevice):
                 continue
             self._last_frame[handle] = unwrapped
             name = self.sensors.get(f"{handle:02X}", f"{handle:02X}")
-            t_ns = min(self.fit.to_host(unwrapped), bound_ns)
+            t_ns = self.clock.to_host(unwrapped, bound_ns)
             flags = (port_status or 0) | (status << 16)
             if transform is None:
                 self._stats["missing"] += 1
@@ -399,8 +392,7 @@ def register_trackers(register):
             "poll_interval_s": Option(float, 0.005,
                                       "longest random pause between BX polls"),
             "reply_timeout_s": Option(float, 1.0, "how long to wait for a reply"),
-            "clock_window_s": Option(float, 300.0,
-                                     "frame-clock history the clock fit uses, in seconds"),
+            **clock_window_option("frame-clock"),
         },
         summary="NDI Aurora EM tracker (Combined API, BX polling, CRC-checked)",
         unavailable=pyserial_missing(),

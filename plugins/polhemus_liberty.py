@@ -27,12 +27,12 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from edge_agent.clock import ClockFit, Unwrapper
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
+from edge_agent.types import PluginContext, PluginError, TrackerSample
 
-from .serial_common import DeviceLost, ProtocolError, SerialDevice, pyserial_missing, serial_options
+from .serial_common import (DeviceClock, DeviceLost, ProtocolError, SerialDevice,
+                            clock_window_option, pyserial_missing, serial_options)
 
 PREAMBLES = (b"LY", b"PA", b"LU")
 COMMANDS = (ord("C"), ord("P"))  # the command that made a record: continuous or single
@@ -206,8 +206,11 @@ class PolhemusLiberty(SerialDevice):
         self.frame_rate_hz: float = options["frame_rate_hz"]
         if self.frame_rate_hz <= 0:
             raise PluginError(f"{self.source}: frame_rate_hz must be positive")
-        self.fit = ClockFit(1e9 / self.frame_rate_hz, window_s=options["clock_window_s"])
-        self.unwrapper = Unwrapper(32, self.frame_rate_hz)
+        needed = self.frame_rate_hz * len(stations or [1]) * (HEADER + BODY.size) * 10
+        if needed > self.baudrate:
+            self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
+                          "but on RS-232 frames will back up", self.source, needed, self.baudrate)
+        self.clock = DeviceClock(self, self.frame_rate_hz, options["clock_window_s"])
         self._parser: LibertyParser  # a fresh one per connection, built by _setup
         self._frame = -1
         self._last_by_station: dict[int, int] = {}
@@ -219,11 +222,6 @@ class PolhemusLiberty(SerialDevice):
         for command in ("F1", "U1", OUTPUT_LIST, "C"):
             ser.write(command.encode() + b"\r")
         self._parser = LibertyParser(self.stations, self.fault)
-        n_stations = len(self.stations) if self.stations else 1
-        needed = self.frame_rate_hz * n_stations * (HEADER + BODY.size) * 10
-        if needed > self.baudrate:
-            self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
-                          "but on RS-232 frames will back up", self.source, needed, self.baudrate)
         deadline = time.monotonic() + SILENCE_S
         while time.monotonic() < deadline:
             data = ser.read(ser.in_waiting or 1)
@@ -240,8 +238,6 @@ class PolhemusLiberty(SerialDevice):
         ser.write(b"P")
 
     def _on_reconnect(self) -> None:
-        self.fit.reset()
-        self.unwrapper.reset()
         self._frame = -1
         self._last_by_station.clear()
 
@@ -260,20 +256,19 @@ class PolhemusLiberty(SerialDevice):
                 raise DeviceLost(f"no valid record for {SILENCE_S:.0f} s")
 
     def _record(self, r: Record) -> None:
-        frame = self.unwrapper.unwrap(r.frame, r.t_ns)
+        frame = self.clock.unwrap(r.frame, r.t_ns)
         if frame > self._frame:
             if self._frame >= 0 and frame > self._frame + 1:
                 self.fault("dropped_frames", f"{self._frame} -> {frame}", n=frame - self._frame - 1)
             self._frame = frame
             self._stats["frames"] += 1
-            self.fit.add(frame, r.t_ns)
-            self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(frame), r.t_ns, "read"))
+            self.clock.read(frame, r.t_ns)
         elif frame <= self._last_by_station.get(r.station, -1):
             self.fault("repeated_frame", f"station {r.station} frame {frame}")
             return
         self._last_by_station[r.station] = frame
         name = self.sensors.get(str(r.station), str(r.station))
-        t_ns = min(self.fit.to_host(frame), r.t_ns)
+        t_ns = self.clock.to_host(frame, r.t_ns)
         self._stats["samples"] += 1
         self.ctx.emit_sample(TrackerSample(
             name, t_ns, frame, r.x_cm * CM_TO_MM, r.y_cm * CM_TO_MM, r.z_cm * CM_TO_MM,
@@ -288,8 +283,7 @@ def register_trackers(register):
             **serial_options(115200),
             "sensors": Option(dict, {}, 'station → keypoint, e.g. { "1" = "thumb_tip" }'),
             "frame_rate_hz": Option(float, 240.0, "the tracker's update rate"),
-            "clock_window_s": Option(float, 300.0,
-                                     "frame-clock history the clock fit uses, in seconds"),
+            **clock_window_option("frame-clock"),
         },
         summary="Polhemus Liberty/Patriot EM tracker (binary continuous mode)",
         unavailable=pyserial_missing(),

@@ -21,8 +21,9 @@ import time
 from collections import Counter
 from typing import Any
 
+from edge_agent.clock import ClockFit, Unwrapper
 from edge_agent.plugins import Option
-from edge_agent.types import DeviceLost, Event, PluginContext, PluginError
+from edge_agent.types import ClockPair, DeviceLost, Event, PluginContext, PluginError
 
 #: How long one read may block, so the thread notices `close()` promptly.
 READ_TIMEOUT_S = 0.05
@@ -39,6 +40,11 @@ def serial_options(baudrate: int) -> dict[str, Option]:
         "reconnect_max_s": Option(float, 5.0,
                                   "longest wait between attempts to reopen a lost port"),
     }
+
+
+def clock_window_option(counter: str) -> dict[str, Option]:
+    return {"clock_window_s": Option(float, 300.0,
+                                     f"{counter} history the clock fit uses, in seconds")}
 
 
 def pyserial_missing() -> str | None:
@@ -67,10 +73,55 @@ class FaultLog:
                              kind.replace("_", " "), f": {detail!r}" if detail != "" else "")
 
 
+class DeviceClock:
+    """A device's wrapping 32-bit counter on the host clock, every raw pair kept.
+
+    Each device reads a counter (the trigger box's microseconds, a tracker's frame number) next
+    to the host time it read it at. The pair is fed to one `ClockFit` and emitted through
+    `ctx.emit_clock_pair` under the device's current clock name, so the store can refit the
+    map later; a time mapped onto the host clock is never later than the read that brought it,
+    whatever the fit says.
+    """
+
+    def __init__(self, device: SerialDevice, units_per_s: float, window_s: float) -> None:
+        self.device = device
+        self.fit = ClockFit(1e9 / units_per_s, window_s=window_s)
+        self.unwrapper = Unwrapper(32, units_per_s)
+
+    def reset(self) -> None:
+        """A new connection may be a restarted device: its counter starts over."""
+        self.fit.reset()
+        self.unwrapper.reset()
+
+    def unwrap(self, counter: int, read_ns: int) -> int:
+        return self.unwrapper.unwrap(counter, read_ns)
+
+    def read(self, device_t: int, read_ns: int) -> None:
+        """A counter value and the host time right after it arrived."""
+        self.fit.add(device_t, read_ns)
+        self.device.ctx.emit_clock_pair(ClockPair(self.device.clock_name, float(device_t),
+                                                  read_ns, "read"))
+
+    def probe(self, device_t: int, sent_ns: int, received_ns: int) -> None:
+        """A counter value in the reply to a probe sent at `sent_ns`: a bounded round trip."""
+        self.fit.add_probe(device_t, sent_ns, received_ns)
+        self.device.ctx.emit_clock_pair(ClockPair(
+            self.device.clock_name, float(device_t), (sent_ns + received_ns) // 2, "probe",
+            rtt_ns=received_ns - sent_ns))
+
+    def to_host(self, device_t: int, read_ns: int) -> int:
+        return min(self.fit.to_host(device_t), read_ns)
+
+
 class SerialDevice:
-    """Base of a serial device plugin; subclasses implement `_setup`, `_loop`, `_teardown`."""
+    """Base of a serial device plugin; subclasses implement `_setup`, `_loop`, `_teardown`.
+
+    A subclass whose device has a counter sets `clock` to a `DeviceClock`; it is reset on
+    every reconnect.
+    """
 
     plugin_name = "serial"
+    clock: DeviceClock | None = None
 
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         self.port: str = options["port"]
@@ -131,7 +182,7 @@ class SerialDevice:
         """Leave the device idle before the port closes (best effort)."""
 
     def _on_reconnect(self) -> None:
-        """Called before the setup after a loss: forget clock state of the old connection."""
+        """Called before the setup after a loss: forget the state of the old connection."""
 
     # -- machinery -------------------------------------------------------------------------
 
@@ -208,6 +259,8 @@ class SerialDevice:
         self.ctx.emit_event(Event(kind="error", t_ns=time.monotonic_ns(), source=self.source,
                                   detail=f"{self.port}: {reason}"))
         self._segment += 1
+        if self.clock is not None:
+            self.clock.reset()
         self._on_reconnect()
 
 

@@ -23,12 +23,12 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from edge_agent.clock import ClockFit, Unwrapper
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import ClockPair, Event, PluginContext, PluginError
+from edge_agent.types import Event, PluginContext, PluginError
 
-from .serial_common import DeviceLost, SerialDevice, pyserial_missing, serial_options
+from .serial_common import (DeviceClock, DeviceLost, SerialDevice, clock_window_option,
+                            pyserial_missing, serial_options)
 
 MAX_LINE = 128
 #: Consecutive unanswered pings after which a box that did answer before counts as lost.
@@ -43,8 +43,7 @@ class SerialTrigger(SerialDevice):
         self.ping_interval_s: float = options["ping_interval_s"]
         if self.ping_interval_s < 0:
             raise PluginError(f"{self.source}: ping_interval_s must be >= 0 (0 turns probes off)")
-        self.fit = ClockFit(1000.0, window_s=options["clock_window_s"])
-        self.unwrapper = Unwrapper(32, 1e6)
+        self.clock = DeviceClock(self, 1e6, options["clock_window_s"])
         self._last_seq: dict[bytes, int] = {}
         self._pending: dict[str, int] = {}  # ping token -> host ns sent
         self._token = 0
@@ -69,9 +68,7 @@ class SerialTrigger(SerialDevice):
     # -- device ----------------------------------------------------------------------------
 
     def _on_reconnect(self) -> None:
-        # The box may have rebooted (USB power): its counter and seqs start over.
-        self.fit.reset()
-        self.unwrapper.reset()
+        # The box may have rebooted (USB power): its seqs start over with its counter.
         self._last_seq.clear()
         self._pending.clear()
         self._answered = False
@@ -141,9 +138,8 @@ class SerialTrigger(SerialDevice):
             self.fault("malformed_line", line[:40])
 
     def _edge(self, kind: bytes, seq: int, counter: int, t_ns: int) -> None:
-        dev_us = self.unwrapper.unwrap(counter, t_ns)
-        self.fit.add(dev_us, t_ns)
-        self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(dev_us), t_ns, "read"))
+        dev_us = self.clock.unwrap(counter, t_ns)
+        self.clock.read(dev_us, t_ns)
         last = self._last_seq.get(kind)
         if last is not None:
             if seq > last + 1:
@@ -152,27 +148,23 @@ class SerialTrigger(SerialDevice):
             elif seq <= last:
                 self.fault("seq_restart", f"{kind.decode()} seq {last} -> {seq}")
         self._last_seq[kind] = seq
-        # The event happened before its line was read, whatever the fit says.
-        event_t = min(self.fit.to_host(dev_us), t_ns)
+        event_t = self.clock.to_host(dev_us, t_ns)
         name = "go" if kind == b"GO" else "ttl"
         self._stats[name] += 1
         self.ctx.emit_event(Event(kind=name, t_ns=event_t, seq=seq, device_t_us=dev_us,
                                   source=self.source))
 
     def _pong(self, token: str, counter: int, t_ns: int) -> None:
-        dev_us = self.unwrapper.unwrap(counter, t_ns)
+        dev_us = self.clock.unwrap(counter, t_ns)
         self._stats["pongs"] += 1
         sent = self._pending.pop(token, None)
         if sent is None:
             self.fault("unexpected_pong", token)
-            self.fit.add(dev_us, t_ns)
-            self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(dev_us), t_ns, "read"))
+            self.clock.read(dev_us, t_ns)
             return
         self._answered = True
         self._unanswered = 0
-        self.fit.add_probe(dev_us, sent, t_ns)
-        self.ctx.emit_clock_pair(ClockPair(self.clock_name, float(dev_us), (sent + t_ns) // 2,
-                                           "probe", rtt_ns=t_ns - sent))
+        self.clock.probe(dev_us, sent, t_ns)
 
 
 @hookimpl
@@ -183,8 +175,7 @@ def register_triggers(register):
             **serial_options(115200),
             "ping_interval_s": Option(float, 1.0,
                                       "seconds between PING clock probes (0 turns them off)"),
-            "clock_window_s": Option(float, 300.0,
-                                     "device-clock history the clock fit uses, in seconds"),
+            **clock_window_option("device-clock"),
         },
         summary="trigger box over serial: GO cues and TTL edges on the host clock",
         unavailable=pyserial_missing(),

@@ -59,7 +59,8 @@ def test_timing_and_drift_with_a_wrapping_drifting_clock(host):
     abs_err = [abs(e) for e in errors]
     assert statistics.median(abs_err) < 1000, statistics.median(abs_err)
     assert max(abs_err) < 5000, max(abs_err)
-    assert dev.fit.ready and abs(dev.fit.drift_ppm - 73.0) < 10, dev.fit.drift_ppm
+    fit = dev.clock.fit
+    assert fit.ready and abs(fit.drift_ppm - 73.0) < 10, fit.drift_ppm
     # The host's GO went out as a cue event and the box answered with a go line.
     cues = sink.kinds("cue")
     assert len(cues) == 1 and any(cmd == b"GO" for _, cmd in box.commands)
