@@ -130,8 +130,8 @@ class OnnxHands:
         self.min_presence = options["min_tracking_confidence"]
         self.hand = options["hand"]
         self._anchors = geo.ssd_anchor_centres()
-        self._palm_crop = _Crop(geo.PALM_INPUT_PX, cv2.BORDER_CONSTANT)
-        self._landmark_crop = _Crop(geo.LANDMARK_INPUT_PX, cv2.BORDER_REPLICATE)
+        self._palm_crop = Crop(geo.PALM_INPUT_PX, cv2.BORDER_CONSTANT)
+        self._landmark_crop = Crop(geo.LANDMARK_INPUT_PX, cv2.BORDER_REPLICATE)
         self._tracked: list[geo.Roi] = []
         self._shape: tuple[int, int] | None = None
         #: palm detector runs so far; tests and the benchmark read it
@@ -209,11 +209,12 @@ class OnnxHands:
                     next_roi=geo.landmarks_roi(xy))
 
 
-class _Crop:
+class Crop:
     """The (1, 3, size, size) BGR pixel tensor of a ROI, as ImageToTensor makes it.
 
     The provisioned models take channels-first BGR values 0–255 (their [0, 1] RGB normalisation
-    is folded into the first convolution), so the crop is one affine warp and one copy. Both
+    is folded into the first convolution), so the crop is one affine warp and a copy per
+    channel (a strided uint8 → float32 copy of the whole patch at once takes 3x as long). Both
     buffers (750 kB for the landmark model) are reused from frame to frame rather than
     allocated and faulted in again each time; the tensor is valid until the next call, which
     is all a session run needs.
@@ -228,7 +229,8 @@ class _Crop:
         patch = cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
                                dst=self.patch, flags=cv2.INTER_LINEAR, borderMode=self.border,
                                borderValue=(0, 0, 0))
-        np.copyto(self.tensor[0], patch.transpose(2, 0, 1))
+        for plane, channel in zip(self.tensor[0], cv2.split(patch)):
+            np.copyto(plane, channel)
         return self.tensor
 
 

@@ -102,6 +102,21 @@ def test_crop_and_projection_are_inverse(rotation):
     assert np.allclose(image_pts[1], [300, 200])
 
 
+@pytest.mark.parametrize("border", [cv2.BORDER_REPLICATE, cv2.BORDER_CONSTANT])
+def test_crop_is_the_warp_as_a_channels_first_tensor(border):
+    rng = np.random.default_rng(7)
+    image = cv2.resize(photo("hand_side_src.jpg"), (320, 240))
+    crop = onnx_hands.Crop(64, border)
+    for _ in range(20):  # inside the image, and beyond its borders
+        roi = geo.Roi(rng.uniform(0, 320), rng.uniform(0, 240), rng.uniform(40, 300),
+                      rng.uniform(40, 300), rng.uniform(-math.pi, math.pi))
+        expected = cv2.warpAffine(image, geo.crop_matrix(roi, 64), (64, 64),
+                                  flags=cv2.INTER_LINEAR, borderMode=border)
+        tensor = crop(image, roi)
+        assert tensor.shape == (1, 3, 64, 64) and tensor.dtype == np.float32
+        assert np.array_equal(tensor[0], expected.transpose(2, 0, 1).astype(np.float32)), roi
+
+
 def test_rect_transformation_shifts_along_the_rotated_axis():
     upright = geo.transform_roi(geo.Roi(100, 100, 40, 20, 0.0), scale=2.0, shift_y=-0.5)
     assert (upright.cx, upright.cy, upright.w, upright.h) == (100, 90, 80, 80)
