@@ -145,6 +145,25 @@ def baseline_of(plugin: str, options: dict, have_mediapipe: bool, fallback: str)
     return f"mediapipe-hands {options['model']} {mode}"
 
 
+TRACKING_TARGET_MS = 5.0
+
+
+def judge_targets(rows: list[dict], tracking: str, have_mediapipe: bool) -> list[dict]:
+    """The issue's two latency targets, judged on this run's medians."""
+    by_label = {r["detector"]: r for r in rows}
+    out = []
+    if tracking in by_label:
+        ms = by_label[tracking]["median_ms"]
+        out.append({"target": f"{tracking} <= {TRACKING_TARGET_MS:g} ms",
+                    "met": ms <= TRACKING_TARGET_MS, "measured": f"{ms:.2f} ms"})
+    if have_mediapipe:
+        ratios = [r["ratio"] for r in rows if r["detector"].startswith("onnx-hands")]
+        out.append({"target": "onnx-hands never slower than mediapipe in the same mode",
+                    "met": max(ratios) <= 1.0,
+                    "measured": f"ratios {min(ratios):.2f}-{max(ratios):.2f}"})
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=60, help="frames in the clip")
@@ -213,6 +232,7 @@ def main() -> None:
     share_note = (f"{tracking}: {medians[tracking]:.2f} ms, of which the landmark model alone "
                   f"takes {medians[MODEL_ALONE]:.2f} ms in this run; the rest is the crop, "
                   "the projection and the next ROI" if tracking in medians else "")
+    targets = judge_targets(rows, tracking, have_mediapipe)
     for run in runs.values():
         close = getattr(run["detector"], "close", None)
         if close:
@@ -226,7 +246,7 @@ def main() -> None:
         print(json.dumps({"frame": [WIDTH, HEIGHT], "frames": len(frames), "rounds": args.rounds,
                           "cold_frames": args.cold_frames,
                           "mediapipe": have_mediapipe, "note": baseline_note,
-                          "model_share": share_note,
+                          "model_share": share_note, "targets": targets,
                           "unavailable": notes, "rows": rows}, indent=2))
         return
     print(f"per-frame detector latency at {WIDTH}x{HEIGHT}, {len(frames)} frames × "
@@ -248,6 +268,9 @@ def main() -> None:
           "detector runs per frame")
     if share_note:
         print(share_note)
+    for target in targets:
+        print(f"target {target['target']}: {'met' if target['met'] else 'NOT met'} "
+              f"({target['measured']})")
 
 
 if __name__ == "__main__":
