@@ -110,6 +110,16 @@ def fourcc_str(code: float) -> str:
     return "".join(chr((value >> (8 * i)) & 0xFF) for i in range(4)).rstrip("\x00")
 
 
+def negotiated_by(cap: Any, buffers: int | None) -> Negotiated:
+    """What an opened `cv2.VideoCapture` reports it delivers."""
+    import cv2
+
+    return Negotiated(fourcc=fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
+                      width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                      height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+                      fps=float(cap.get(cv2.CAP_PROP_FPS)), buffers=buffers)
+
+
 class OpenCVV4L2Backend:
     """`cv2.VideoCapture(device, CAP_V4L2, params)`: settings at open time, one stream reset."""
 
@@ -141,11 +151,7 @@ class OpenCVV4L2Backend:
         self.cap = cap
         self._failures = 0
         buffers = cap.get(cv2.CAP_PROP_BUFFERSIZE)
-        return Negotiated(fourcc=fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
-                          width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                          height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                          fps=float(cap.get(cv2.CAP_PROP_FPS)),
-                          buffers=int(buffers) if buffers > 0 else None)
+        return negotiated_by(cap, buffers=int(buffers) if buffers > 0 else None)
 
     def read(self) -> Capture | None:
         import cv2
@@ -197,10 +203,7 @@ class FileBackend:
             raise PluginError(f"v4l2: cannot open video file {self.path}")
         self.cap = cap
         self._stamps = iter(self.scenario.frames(0)) if self.scenario is not None else None
-        return Negotiated(fourcc=fourcc_str(cap.get(cv2.CAP_PROP_FOURCC)),
-                          width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                          height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                          fps=float(cap.get(cv2.CAP_PROP_FPS)), buffers=None)
+        return negotiated_by(cap, buffers=None)
 
     def read(self) -> Capture | None:
         ok, image = self.cap.read()
