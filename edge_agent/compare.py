@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,16 +41,23 @@ def read_camera_csv(path: Path) -> Series:
 def read_em_csv(path: Path, params: kin.KinematicsParams) -> Series:
     """EM CSV (`t_s,sensor,x_mm,y_mm,z_mm,...`) → filtered aperture and wrist speed."""
     rows = _rows(path, ("t_s", "sensor", "x_mm", "y_mm", "z_mm"))
-    by_sensor: dict[str, tuple[list[float], list[list[float]]]] = {}
-    for i, r in rows:
-        pos = [_num(r, k, path, i) for k in ("x_mm", "y_mm", "z_mm")]
-        ts, xs = by_sensor.setdefault(r["sensor"], ([], []))
-        ts.append(_num(r, "t_s", path, i))
-        xs.append(pos)
+    samples = [(r["sensor"], _num(r, "t_s", path, i),
+                [_num(r, k, path, i) for k in ("x_mm", "y_mm", "z_mm")]) for i, r in rows]
     try:
-        return em_series({k: (np.array(t), np.array(x)) for k, (t, x) in by_sensor.items()}, params)
+        return em_series(group_by_sensor(samples), params)
     except CompareInputError as exc:
         raise CompareInputError(f"{path}: {exc}") from None
+
+
+def group_by_sensor(samples: Iterable[tuple[str, float, Sequence[float]]],
+              ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(sensor, t_s, (x, y, z) mm) samples → per sensor: times (N,) and positions (N, 3)."""
+    grouped: dict[str, tuple[list[float], list[Sequence[float]]]] = {}
+    for sensor, t_s, xyz_mm in samples:
+        ts, xs = grouped.setdefault(sensor, ([], []))
+        ts.append(t_s)
+        xs.append(xyz_mm)
+    return {k: (np.array(t), np.array(x, dtype=float)) for k, (t, x) in grouped.items()}
 
 
 def em_series(by_sensor: dict[str, tuple[np.ndarray, np.ndarray]],

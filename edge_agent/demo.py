@@ -126,15 +126,11 @@ def camera_vs_em(store: Store, trial_id: int, params: Any) -> dict[str, Any]:
         if r["name"] in cam:
             cam[r["name"]][index[r["t_ns"]]] = (r["x_mm"], r["y_mm"], r["z_mm"])
     t_s = np.array(t_ns) / 1e9
-    em: dict[str, tuple[list, list]] = {}
-    for r in em_rows:
-        ts, xs = em.setdefault(r["sensor"], ([], []))
-        ts.append(r["t_ns"] / 1e9)
-        xs.append((r["x_mm"], r["y_mm"], r["z_mm"]))
+    em = compare.group_by_sensor((r["sensor"], r["t_ns"] / 1e9, (r["x_mm"], r["y_mm"], r["z_mm"]))
+                                 for r in em_rows)
     result = compare.compare(
         compare.camera_series(t_s, cam["thumb_tip"], cam["index_tip"], cam["wrist"], params),
-        compare.em_series({k: (np.array(t), np.array(x)) for k, (t, x) in em.items()}, params),
-        offset_s=0.0)
+        compare.em_series(em, params), offset_s=0.0)
     return {k: result[k] for k in ("aperture_mm", "wrist_speed_mm_s")}
 
 
