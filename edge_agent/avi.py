@@ -39,13 +39,14 @@ class MjpegAviWriter:
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise OSError(f"{self.path}: JPEG encoding failed")
-        data = jpeg.tobytes()
+        size = jpeg.size
         offset = self._f.tell() - self._movi_fourcc_at
-        self._f.write(b"00dc" + struct.pack("<I", len(data)) + data)
-        if len(data) % 2:
+        self._f.write(b"00dc" + struct.pack("<I", size))
+        self._f.write(jpeg)  # the encoder's buffer as it is, not copied into bytes
+        if size % 2:
             self._f.write(b"\0")
-        self._index.append((offset, len(data)))
-        self._max_chunk = max(self._max_chunk, len(data))
+        self._index.append((offset, size))
+        self._max_chunk = max(self._max_chunk, size)
         self.n_frames += 1
 
     def sync(self) -> None:
