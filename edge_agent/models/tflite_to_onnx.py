@@ -291,20 +291,11 @@ class _Converter:
 
     def _conv(self, op, ins, outs) -> None:
         o = self._options(op, "Conv2DOptions")
-        x, w = self.tensors[ins[0]], self.tensors[ins[1]]
+        w = self.tensors[ins[1]]
         if w.const is None:
             raise UnsupportedModel("CONV_2D with non-constant weights")
         weight = w.const.astype(np.float32).transpose(0, 3, 1, 2)  # OHWI → OIHW
-        kernel = weight.shape[2:]
-        strides, dilation = (o.StrideH(), o.StrideW()), (o.DilationHFactor(), o.DilationWFactor())
-        inputs = [self._get(ins[0], "nchw"), self._const(weight, w.name)]
-        if len(ins) > 2 and ins[2] >= 0:
-            inputs.append(self._get(ins[2], "native"))
-        y = self._node("Conv", inputs, hint=self.tensors[outs[0]].name,
-                       kernel_shape=list(kernel), strides=list(strides),
-                       dilations=list(dilation),
-                       pads=self._pads(o.Padding(), x.shape[1:3], kernel, strides, dilation))
-        self._set(outs[0], self._activation(y, o.FusedActivationFunction(), "act"), "nchw")
+        self._conv_node(o, ins, outs, weight, group=1)
 
     def _depthwise(self, op, ins, outs) -> None:
         o = self._options(op, "DepthwiseConv2DOptions")
@@ -319,12 +310,18 @@ class _Converter:
         # TFLite [1, kh, kw, C*M] with output channel c*M + m; ONNX grouped conv with group=C
         # expects [C*M, 1, kh, kw] ordered the same way.
         weight = w.const.astype(np.float32).transpose(3, 0, 1, 2)
+        self._conv_node(o, ins, outs, weight, group=in_channels)
+
+    def _conv_node(self, o, ins, outs, weight: np.ndarray, group: int) -> None:
+        """One ONNX Conv (OIHW `weight`) for a TFLite conv's options, bias and activation."""
+        x, w = self.tensors[ins[0]], self.tensors[ins[1]]
         kernel = weight.shape[2:]
         strides, dilation = (o.StrideH(), o.StrideW()), (o.DilationHFactor(), o.DilationWFactor())
         inputs = [self._get(ins[0], "nchw"), self._const(weight, w.name)]
         if len(ins) > 2 and ins[2] >= 0:
             inputs.append(self._get(ins[2], "native"))
-        y = self._node("Conv", inputs, hint=self.tensors[outs[0]].name, group=in_channels,
+        extra = {"group": group} if group != 1 else {}
+        y = self._node("Conv", inputs, hint=self.tensors[outs[0]].name, **extra,
                        kernel_shape=list(kernel), strides=list(strides),
                        dilations=list(dilation),
                        pads=self._pads(o.Padding(), x.shape[1:3], kernel, strides, dilation))
