@@ -722,28 +722,29 @@ def free_mask(n_planes: int, *, fix_principal_point: bool, distortion: str) -> n
 
 def refine(samples: LaserSamples, x0: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, bool]:
     """Levenberg-Marquardt on the reprojection error over the free parameters of x0."""
-    n_planes = samples.n_planes
-    args = (samples.R_BE, samples.p_BE_mm, samples.plane, n_planes)
-
     def full(z):
         x = x0.astype(z.dtype).copy()
         x[free] = z
         return x
 
-    def batch_res(xb):
-        uv = project(xb, *args)[0] - samples.uv_px
-        return uv.reshape(uv.shape[:-2] + (-1,))
-
     def res(z):
-        return batch_res(full(z))
+        return residuals(samples, full(z))
 
     def jac(z):
-        return _complex_step_jacobian(batch_res, full(z), free)
+        return _complex_step_jacobian(lambda xb: residuals(samples, xb), full(z), free)
 
     with np.errstate(all="ignore"):
         sol = _least_squares(res, x0[free], jac=jac, method="lm", x_scale="jac",
                              ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=100)
     return full(sol.x), bool(sol.success) and bool(np.all(np.isfinite(sol.x)))
+
+
+def residuals(samples: LaserSamples, x: np.ndarray) -> np.ndarray:
+    """Reprojection residuals (u, v per spot, px) of parameter vector(s) x, batched over its
+    leading axes (the complex-step Jacobian passes one perturbed vector per free parameter)."""
+    uv = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)[0]
+    r = uv - samples.uv_px
+    return r.reshape(r.shape[:-2] + (-1,))
 
 
 def rms_error(samples: LaserSamples, x: np.ndarray) -> float:
@@ -784,13 +785,8 @@ def sigmas(samples: LaserSamples, x: np.ndarray,
     """Standard deviations from the Jacobian, scaled by the residual variance: per parameter
     (vector, 0 where fixed) and propagated to every reported quantity (the sigma P object)."""
     n_planes = samples.n_planes
-    args = (samples.R_BE, samples.p_BE_mm, samples.plane, n_planes)
-    def batch_res(xb):
-        uv = project(xb, *args)[0] - samples.uv_px
-        return uv.reshape(uv.shape[:-2] + (-1,))
-
-    J = _complex_step_jacobian(batch_res, x, free)
-    r = batch_res(x)
+    J = _complex_step_jacobian(lambda xb: residuals(samples, xb), x, free)
+    r = residuals(samples, x)
     dof = max(1, len(r) - int(free.sum()))
     s2 = float(r @ r) / dof
     cov = s2 * np.linalg.pinv(J.T @ J)
