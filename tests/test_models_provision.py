@@ -5,7 +5,10 @@ tests need no network; they skip only when provisioning was never run on this ma
 """
 
 import json
+import subprocess
+import sys
 import zipfile
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -96,3 +99,57 @@ def test_missing_models_tell_the_user_to_provision(tmp_path, monkeypatch):
     assert listing["data_dir"] == str(tmp_path / "empty")
     assert {m["name"]: m["state"] for m in listing["models"]} == {
         name: "missing" for name in models.CATALOG}
+
+
+def fake_mediapipe(root, originals):
+    """An installed-looking `mediapipe` package under `root` holding the model files."""
+    for name, data in originals.items():
+        path = root / "mediapipe" / "modules" / prov.SOURCES[name][0]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    (root / "mediapipe" / "__init__.py").write_text("")
+    return root / "mediapipe"
+
+
+def test_provision_takes_the_models_of_an_installed_mediapipe(tflite_originals, tmp_path,
+                                                              monkeypatch):
+    package = fake_mediapipe(tmp_path / "site", tflite_originals)
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    monkeypatch.delitem(sys.modules, "mediapipe", raising=False)
+    monkeypatch.setattr(prov, "_from_download", lambda log: pytest.fail("must not download"))
+    done = prov.provision(directory=tmp_path / "m")
+    assert done.source == f"installed mediapipe at {package}"
+    assert prov.check(tmp_path / "m") == {name: "ok" for name in models.CATALOG}
+
+    # an installed mediapipe whose files are not the pinned bytes is passed over
+    (package / "modules" / prov.SOURCES["palm_detection_lite.tflite"][0]).write_bytes(b"x")
+    assert prov._from_installed() is None
+
+
+def test_provision_downloads_the_wheel_alone_when_no_mediapipe_is_installed(
+        tflite_originals, tmp_path, monkeypatch):
+    commands = []
+
+    def pip(cmd, **kwargs):  # what `pip download -d DIR` leaves behind
+        commands.append(cmd)
+        target = Path(cmd[cmd.index("-d") + 1])
+        make_wheel(target / f"mediapipe-{prov.MEDIAPIPE_VERSION}-cp311-cp311-linux.whl",
+                   tflite_originals)
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(prov, "_from_installed", lambda: None)
+    monkeypatch.setattr(prov.subprocess, "run", pip)
+    done = prov.provision(directory=tmp_path / "m")
+    assert done.source.startswith(f"downloaded mediapipe-{prov.MEDIAPIPE_VERSION}")
+    assert prov.check(tmp_path / "m") == {name: "ok" for name in models.CATALOG}
+    (cmd,) = commands
+    assert cmd[1:4] == ["-m", "pip", "download"]
+    assert {"--no-deps", "--only-binary=:all:",
+            f"mediapipe=={prov.MEDIAPIPE_VERSION}"} <= set(cmd)
+
+    # offline: pip fails, and the message says what to do instead
+    monkeypatch.setattr(prov.subprocess, "run", lambda cmd, **kw: subprocess.CompletedProcess(
+        cmd, 1, "", "ERROR: Could not find a version that satisfies the requirement\n"))
+    with pytest.raises(prov.ProvisionError, match="Could not find a version.*--from-wheel"):
+        prov.provision(directory=tmp_path / "other")
+    assert not (tmp_path / "other" / models.MANIFEST).exists()
