@@ -224,13 +224,8 @@ class PolhemusLiberty(SerialDevice):
         self._parser = LibertyParser(self.stations, self.fault)
         deadline = time.monotonic() + SILENCE_S
         while time.monotonic() < deadline:
-            data = ser.read(ser.in_waiting or 1)
-            if data:
-                records = self._parser.feed(data, time.monotonic_ns())
-                if records:
-                    for r in records:
-                        self._record(r)
-                    return
+            if self._pump(ser):
+                return
         raise ProtocolError(f"no Liberty records within {SILENCE_S:.0f} s after F1, U1, "
                             f"{OUTPUT_LIST}, C")
 
@@ -244,16 +239,19 @@ class PolhemusLiberty(SerialDevice):
     def _loop(self, ser: Any) -> None:
         last_record = time.monotonic()
         while not self._stop.is_set():
-            data = ser.read(ser.in_waiting or 1)
-            t = time.monotonic_ns()
-            if data:
-                records = self._parser.feed(data, t)
-                if records:
-                    last_record = time.monotonic()
-                for r in records:
-                    self._record(r)
-            if time.monotonic() - last_record > SILENCE_S:
+            if self._pump(ser):
+                last_record = time.monotonic()
+            elif time.monotonic() - last_record > SILENCE_S:
                 raise DeviceLost(f"no valid record for {SILENCE_S:.0f} s")
+
+    def _pump(self, ser: Any) -> bool:
+        """Read what has arrived, stamped at the read; True when it completed a valid record."""
+        data = ser.read(ser.in_waiting or 1)
+        t = time.monotonic_ns()
+        records = self._parser.feed(data, t) if data else []
+        for r in records:
+            self._record(r)
+        return bool(records)
 
     def _record(self, r: Record) -> None:
         frame = self.clock.unwrap(r.frame, r.t_ns)
