@@ -49,8 +49,8 @@ def read_em_csv(path: Path, params: kin.KinematicsParams) -> Series:
         raise CompareInputError(f"{path}: {exc}") from None
 
 
-def group_by_sensor(samples: Iterable[tuple[str, float, Sequence[float]]],
-              ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def group_by_sensor(samples: Iterable[tuple[str, float, Sequence[float]]]
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """(sensor, t_s, (x, y, z) mm) samples → per sensor: times (N,) and positions (N, 3)."""
     grouped: dict[str, tuple[list[float], list[Sequence[float]]]] = {}
     for sensor, t_s, xyz_mm in samples:
