@@ -18,11 +18,15 @@ import numpy as np
 from edge_agent.plugins import Option
 from edge_agent.types import Frame, Keypoints2D, PluginContext, PluginError
 
-#: The options both estimators take, with the same meaning and defaults; `check_common`
+#: The option `load_calibration` reads, for every estimator that takes a camera calibration.
+CALIBRATION_OPTION = Option(str, "", "camera calibration JSON (relative to the config file, "
+                                     "DESIGN §8); empty: use the intrinsics the source gives "
+                                     "with each frame")
+
+#: The options both PnP estimators take, with the same meaning and defaults; `check_common`
 #: checks them.
 COMMON_OPTIONS = {
-    "calibration": Option(str, "", "camera calibration JSON (relative to the config file); "
-                                   "empty: use the intrinsics the source gives"),
+    "calibration": CALIBRATION_OPTION,
     "min_confidence": Option(float, 0.5, "landmarks below this confidence are not used"),
     "tolerance_px": Option(float, 4.0, "RMS reprojection error of the pose fit at which "
                                        "quality halves"),

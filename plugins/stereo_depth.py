@@ -36,8 +36,7 @@ MIN_AGREEMENT = 2 / 3
 ASPECT_TOLERANCE = 0.01
 
 OPTIONS = {
-    "calibration": Option(str, "", "camera calibration JSON (DESIGN §8); empty: use the "
-                                   "intrinsics the source carries with each frame"),
+    "calibration": pnp_common.CALIBRATION_OPTION,
     "window_px": Option(int, 5, "side of the square depth window around each keypoint (odd)"),
     "min_valid_fraction": Option(float, 0.3, "leave a point out when fewer window pixels "
                                              "than this have depth"),
