@@ -56,7 +56,6 @@ class TrialRecord:
     points: dict[str, list[list[float]]] = field(
         default_factory=lambda: {name: [] for name in CLINICAL_POINTS})
     last_seq: int | None = None
-    health_at_start: dict[str, Any] = field(default_factory=dict)
 
     def contains(self, t_ns: int) -> bool:
         return self.info.start_t_ns <= t_ns <= self.end_t_ns
@@ -348,8 +347,7 @@ class Recorder:
             kinematics=self.config.kinematics.as_dict(), video_path=rel(video_path),
             timestamps_path=rel(ts_path)))
         fps = float(getattr(self.source, "fps", 0) or 30.0)
-        self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps),
-                                 health_at_start=self._source_health() or {})
+        self.trial = TrialRecord(info, go.t_ns + self.duration_ns, VideoSink(video_path, ts_path, fps))
         self._hook("trial_started", trial=info)
         self.writer.run(lambda db: st.assign_events(db, self.session.id, info.id, start, go.t_ns))
         for frame in [f for f in self._frames if self.trial.contains(f.t_ns)]:
@@ -406,10 +404,6 @@ class Recorder:
             metrics = trial_metrics(trial.t_ns, trial.points, trial.info.go_t_ns,
                                     self.config.kinematics)
         health = self._source_health()
-        if health and "n_dropped" in health and "n_dropped" in trial.health_at_start:
-            # what the source itself lost while this trial was recorded (its counters run
-            # for the whole session)
-            health["n_dropped_during_trial"] = health["n_dropped"] - trial.health_at_start["n_dropped"]
         self.writer.run(lambda db: st.finish_trial(
             db, trial_id=trial.info.id, status=status, end_t_ns=trial.end_t_ns,
             n_frames=trial.n_frames, n_dropped=trial.n_dropped, metrics=metrics,

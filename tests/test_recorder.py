@@ -78,8 +78,8 @@ def test_two_trials_complete_with_metrics_frames_events_and_samples(tmp_path, ho
         assert video.stat().st_size > 0
         assert csv_lines[0] == "frame,t_ns" and len(csv_lines) == 1 + results[0].n_frames
         health = [json.loads(t["source_health_json"]) for t in trials]
-        assert [h["n_dropped_during_trial"] for h in health] == [2, 0]
-        assert health[1]["n_dropped"] == 2  # the source's own count is for the session
+        # the source's own count runs for the session; the trial's own is trials.n_dropped
+        assert health[1]["n_dropped"] == 2 and trials[1]["n_dropped"] == 0
         plugins = {(p["kind"], p["name"]) for p in store.session_plugins(rec.session.id)}
         assert ("source", "scripted") in plugins and ("tracker", "scripted-em") in plugins
 
