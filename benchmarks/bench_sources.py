@@ -14,7 +14,7 @@ in this one process:
 
 Printed per source: frames expected/got, drops seen by the agent (the source's own count and
 the seq gaps a recorder would count; the camera drops nothing, so every drop is the agent's),
-capture→stored latency (p50/p99) against the bare loop's capture→in-hand latency, the
+capture→3D points latency (p50/p99) against the bare loop's capture→in-hand latency, the
 per-frame overhead (difference of medians), and CPU time per frame for both, as ratios.
 
     python benchmarks/bench_sources.py            # 60 s per run (6 runs)
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
               f"frames, {r['source_only_drops']} drops")
         print(f"  capture->3D points, about to be stored (agent)  p50 {r['agent_latency_ms_p50']:.3f} ms  "
               f"p99 {r['agent_latency_ms_p99']:.3f} ms")
-        print(f"  per-frame overhead capture->store: {r['overhead_ms_per_frame']:.3f} ms "
+        print(f"  per-frame overhead capture->3D points: {r['overhead_ms_per_frame']:.3f} ms "
               f"(p50 difference)")
         print(f"  CPU per frame: bare {r['bare_cpu_ms_per_frame']:.3f} ms, agent "
               f"{r['agent_cpu_ms_per_frame']:.3f} ms, ratio {r['cpu_ratio']:.1f}x; "
