@@ -114,18 +114,17 @@ class LandmarkModelAlone:
 
     On a shared virtual machine the host's speed drifts by tens of percent from one minute
     to the next; this row, interleaved with the others, shows how much of a detector's time
-    is the model itself in this very run.
+    is the model itself in this very run. It takes the intra-op thread count of the first
+    onnx-hands rows, so it is their model as they run it.
     """
 
-    palm_runs = 0
-
-    def __init__(self) -> None:
+    def __init__(self, threads: int) -> None:
         import onnxruntime as ort
 
         from edge_agent import models
 
         options = ort.SessionOptions()
-        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         self.session = ort.InferenceSession(str(models.model_path("hand_landmark_lite.onnx")),
                                             options, providers=["CPUExecutionProvider"])
         self.tensor = np.random.default_rng(0).integers(
@@ -194,8 +193,9 @@ def main() -> None:
     have_mediapipe = any(r["plugin"] == "mediapipe-hands" for r in runs.values())
     if not any(r["plugin"] == "onnx-hands" for r in runs.values()):
         sys.exit("bench_detectors: onnx-hands is unavailable; " + "; ".join(notes))
-    runs[MODEL_ALONE] = {"plugin": "model", "options": {"model": "lite", "tracking": True},
-                         "detector": LandmarkModelAlone(), "ms": [], "found": 0, "cpu_s": 0.0}
+    # no hand and no baseline: its ratio would compare it with a detector finding one
+    runs[MODEL_ALONE] = {"plugin": "model", "options": {}, "ms": [], "found": 0, "cpu_s": 0.0,
+                         "detector": LandmarkModelAlone(threads[0])}
 
     for run in runs.values():  # warm-up: first inference allocates, first frame detects
         run["clip"] = marker_frames if run["plugin"] == "color-markers" else frames
@@ -217,14 +217,15 @@ def main() -> None:
     rows = []
     for label, run in runs.items():
         ms = np.array(run["ms"])
-        base = baseline_of(run["plugin"], run["options"], have_mediapipe, fallback)
+        base = (None if run["plugin"] == "model" else
+                baseline_of(run["plugin"], run["options"], have_mediapipe, fallback))
         base_ms = float(np.median(runs[base]["ms"])) if base in runs else float("nan")
         rows.append({"detector": label, "median_ms": float(np.median(ms)),
                      "mean_ms": float(ms.mean()), "p10_ms": float(np.percentile(ms, 10)),
                      "cpu_ms": run["cpu_s"] * 1e3 / len(ms),
                      "p90_ms": float(np.percentile(ms, 90)),
                      "frames_with_keypoints": run["found"] / len(ms), "baseline": base,
-                     "ratio": float(np.median(ms)) / base_ms,
+                     "ratio": float(np.median(ms)) / base_ms if base else None,
                      "palm_runs_per_frame": (run["detector"].palm_runs - run["palm_runs0"])
                      / len(ms) if run["plugin"] == "onnx-hands" else None})
     medians = {r["detector"]: r["median_ms"] for r in rows}
@@ -259,10 +260,11 @@ def main() -> None:
           f"{'found':>6} {'palm/f':>6} {'ratio':>6}")
     for r in rows:
         palm = "" if r["palm_runs_per_frame"] is None else f"{r['palm_runs_per_frame']:.2f}"
+        ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
         print(f"{r['detector']:34} {r['median_ms']:6.2f}ms {r['mean_ms']:6.2f}ms "
               f"{r['p10_ms']:6.2f}ms {r['p90_ms']:6.2f}ms {r['cpu_ms']:6.2f}ms "
               f"{r['frames_with_keypoints']:6.0%} "
-              f"{palm:>6} {r['ratio']:6.2f}")
+              f"{palm:>6} {ratio:>6}")
     print("ratio: median over the baseline's median; p10: the least disturbed decile on a "
           "shared machine; cpu: process CPU time per frame, all threads; palm/f: palm "
           "detector runs per frame")
