@@ -113,14 +113,16 @@ class Detector:
         if self.spec.charuco:
             return self._detect_charuco(gray)
         size = (self.spec.cols, self.spec.rows)
+        # Most frames of a live session show no board: OpenCV's quick quad check turns them
+        # away in a few ms, before the exhaustive search (about 230 ms at 640x480) and the
+        # fallback run on them.
+        if not cv2.checkChessboard(gray, size):
+            return None, "board not found"
         ok, corners = cv2.findChessboardCornersSB(
             gray, size, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
         if not ok:
-            # FAST_CHECK: a frame without a board (most frames of a live session) is turned
-            # away in milliseconds instead of after the full quad search
             ok, corners = cv2.findChessboardCorners(
-                gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-                | cv2.CALIB_CB_FAST_CHECK)
+                gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
             if not ok:
                 return None, "board not found"
             corners = cv2.cornerSubPix(
