@@ -748,9 +748,9 @@ def residuals(samples: LaserSamples, x: np.ndarray) -> np.ndarray:
 
 
 def rms_error(samples: LaserSamples, x: np.ndarray) -> float:
-    uv, _, _ = project(x, samples.R_BE, samples.p_BE_mm, samples.plane, samples.n_planes)
-    r = uv - samples.uv_px
-    return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+    """RMS of the spots' reprojection distances, px."""
+    r = residuals(samples, x)
+    return float(np.sqrt(2.0 * np.mean(r * r)))  # r holds u and v of each spot
 
 
 def check_solution(samples: LaserSamples, x: np.ndarray) -> str | None:
