@@ -10,7 +10,7 @@ never imports it.
 
 from __future__ import annotations
 
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Sequence, TypeVar
 
 import numpy as np
 
@@ -48,6 +48,19 @@ def check_options(options: dict[str, Any], owner: str) -> None:
     for key in ("min_detection_confidence", "min_tracking_confidence"):
         if not 0.0 <= options[key] <= 1.0:
             raise PluginError(f"{owner}: {key} must be within [0, 1]")
+
+
+Hand = TypeVar("Hand")
+
+
+def pick_hand(hands: Sequence[Hand], which: str, *, side: Callable[[Hand], str],
+              area_px2: Callable[[Hand], float]) -> Hand | None:
+    """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
+    if which != "any":
+        hands = [h for h in hands if side(h) == which]
+    if len(hands) < 2:  # the usual frame: no area to compute
+        return hands[0] if hands else None
+    return max(hands, key=area_px2)
 
 
 def check_image(image: np.ndarray, owner: str) -> None:

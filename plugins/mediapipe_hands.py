@@ -128,12 +128,9 @@ def landmarks_to_points(normalised: list[tuple[float, float]], *, width: int,
 
 
 def pick_hand(hands: list[dict[str, Any]], which: str) -> dict[str, Any] | None:
-    """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
-    if which != "any":
-        hands = [h for h in hands if hand_common.SIDE_OF_LABEL[h["label"]] == which]
-    if not hands:
-        return None
-    return max(hands, key=lambda h: _bbox_area_px2(h["points"]))
+    return hand_common.pick_hand(hands, which,
+                                 side=lambda h: hand_common.SIDE_OF_LABEL[h["label"]],
+                                 area_px2=lambda h: _bbox_area_px2(h["points"]))
 
 
 def _bbox_area_px2(points: dict[str, Keypoint2D]) -> float:

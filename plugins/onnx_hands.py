@@ -235,12 +235,8 @@ class Crop:
 
 
 def pick_hand(hands: list[Hand], which: str) -> Hand | None:
-    """The hand to report: of the wanted side, the largest in the image (nearest the camera)."""
-    if which != "any":
-        hands = [h for h in hands if h.side == which]
-    if len(hands) < 2:
-        return hands[0] if hands else None
-    return max(hands, key=lambda h: float(np.prod(np.ptp(h.landmarks, axis=0))))
+    return hand_common.pick_hand(hands, which, side=lambda h: h.side,
+                                 area_px2=lambda h: float(np.prod(np.ptp(h.landmarks, axis=0))))
 
 
 def _check(options: dict[str, Any]) -> None:
