@@ -45,6 +45,10 @@ def check_options(options: dict[str, Any], owner: str) -> None:
     by the host)."""
     if options["max_hands"] < 1:
         raise PluginError(f"{owner}: max_hands must be at least 1")
+    if options["hand"] != "any" and options["max_hands"] < 2:
+        # with one hand looked for, the other hand may be the one found, and then dropped
+        raise PluginError(f"{owner}: hand = {options['hand']!r} needs max_hands = 2, so that "
+                          f"both hands are looked for and the {options['hand']} one is kept")
     for key in ("min_detection_confidence", "min_tracking_confidence"):
         if not 0.0 <= options[key] <= 1.0:
             raise PluginError(f"{owner}: {key} must be within [0, 1]")

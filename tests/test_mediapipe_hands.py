@@ -82,6 +82,7 @@ def test_takes_the_options_and_defaults_of_onnx_hands(provider):
 
 @pytest.mark.parametrize("bad, message", [
     ({"max_hands": 0}, "max_hands must be at least 1"),
+    ({"hand": "left"}, "hand = 'left' needs max_hands = 2"),
     ({"min_tracking_confidence": -0.1}, "min_tracking_confidence must be within"),
 ])
 def test_bad_options_are_plugin_errors(provider, bad, message):

@@ -165,6 +165,7 @@ def test_models_from_another_converter_version_are_unavailable(monkeypatch, tmp_
 
 @pytest.mark.parametrize("bad,message", [
     ({"max_hands": 0}, "max_hands must be at least 1"),
+    ({"hand": "right"}, "hand = 'right' needs max_hands = 2"),
     ({"min_detection_confidence": 1.5}, "min_detection_confidence must be within"),
     ({"intra_op_threads": 0}, "intra_op_threads must be at least 1"),
 ])
@@ -248,8 +249,8 @@ def test_letterbox_is_undone(still, canvas, offset):
 def test_hand_option_picks_the_subjects_side(provisioned):
     # an unmirrored left hand, palm to the camera (thumb on the image's left)
     image = photo("hand_open_palm.jpg")
-    left = onnx_hands.OnnxHands(options(hand="left", tracking=False))
-    right = onnx_hands.OnnxHands(options(hand="right", tracking=False))
+    left = onnx_hands.OnnxHands(options(hand="left", tracking=False, max_hands=2))
+    right = onnx_hands.OnnxHands(options(hand="right", tracking=False, max_hands=2))
     assert left.detect(Frame(image, 0, 0)).points
     assert right.detect(Frame(image, 0, 0)).points == {}
     # mirrored, it is a right hand
