@@ -76,7 +76,11 @@ def cli(log_level: str) -> None:
 
 
 def apply_config_log_level(level: str) -> None:
-    """A config's `[log] level` holds unless `--log-level` was given on the command line."""
+    """A recording logs at its config's `[log] level` unless `--log-level` was given.
+
+    A config without `[log]` means INFO (`Config.log_level`), not the CLI's WARNING: a
+    recording's trial starts and device losses belong in the service's journal.
+    """
     root = click.get_current_context().find_root()
     if root.get_parameter_source("log_level") is click.core.ParameterSource.DEFAULT:
         logging.getLogger().setLevel(level)
