@@ -52,7 +52,7 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
     if "markers" not in provides and "landmarks21" not in provides:
         raise config_mod.ConfigError(
             f"demo: detector {detector!r} gives neither markers nor hand landmarks")
-    db = workdir / "edge-agent.db"
+    db = workdir / config_mod.DEFAULT_STORE
     start_ns = time.monotonic_ns() + int(1.0e9)
     scenario = Scenario(n_trials=trials, period_s=DEMO_PERIOD_S, first_go_s=DEMO_FIRST_GO_S, seed=0)
     go_ns = [start_ns + int(round(g * 1e9)) for g in scenario.go_times_s]
