@@ -29,9 +29,9 @@ from typing import Any
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import PluginContext, PluginError, TrackerSample
+from edge_agent.types import DeviceLost, PluginContext, PluginError, TrackerSample
 
-from .serial_common import (DeviceClock, DeviceLost, ProtocolError, SerialDevice,
+from .serial_common import (DeviceClock, ProtocolError, SerialDevice,
                             clock_window_option, pyserial_missing, serial_options)
 
 PREAMBLES = (b"LY", b"PA", b"LU")
@@ -211,7 +211,8 @@ class PolhemusLiberty(SerialDevice):
             self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
                           "but on RS-232 frames will back up", self.source, needed, self.baudrate)
         self.clock = DeviceClock(self, self.frame_rate_hz, options["clock_window_s"])
-        self._parser: LibertyParser  # a fresh one per connection, built by _setup
+        # per connection, set by _setup
+        self._parser: LibertyParser
         self._frame = -1
         self._last_by_station: dict[int, int] = {}
 
@@ -221,7 +222,10 @@ class PolhemusLiberty(SerialDevice):
         ser.reset_input_buffer()
         for command in ("F1", "U1", OUTPUT_LIST, "C"):
             ser.write(command.encode() + b"\r")
+        # a new connection: a fresh parser, and no frame seen yet (the unit may have restarted)
         self._parser = LibertyParser(self.stations, self.fault)
+        self._frame = -1
+        self._last_by_station.clear()
         deadline = time.monotonic() + SILENCE_S
         while time.monotonic() < deadline:
             if self._pump(ser):
@@ -231,10 +235,6 @@ class PolhemusLiberty(SerialDevice):
 
     def _teardown(self, ser: Any) -> None:
         ser.write(b"P")
-
-    def _on_reconnect(self) -> None:
-        self._frame = -1
-        self._last_by_station.clear()
 
     def _loop(self, ser: Any) -> None:
         last_record = time.monotonic()
