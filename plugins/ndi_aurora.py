@@ -35,9 +35,9 @@ from typing import Any
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import PluginContext, PluginError, TrackerSample
+from edge_agent.types import DeviceLost, PluginContext, PluginError, TrackerSample
 
-from .serial_common import (DeviceClock, DeviceLost, ProtocolError, SerialDevice,
+from .serial_common import (DeviceClock, ProtocolError, SerialDevice,
                             clock_window_option, pyserial_missing, serial_options)
 
 COMM_CODES = {9600: "0", 14400: "1", 19200: "2", 38400: "3", 57600: "4", 115200: "5",

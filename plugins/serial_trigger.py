@@ -25,9 +25,9 @@ from typing import Any
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import Event, PluginContext, PluginError
+from edge_agent.types import DeviceLost, Event, PluginContext, PluginError
 
-from .serial_common import (DeviceClock, DeviceLost, SerialDevice, clock_window_option,
+from .serial_common import (DeviceClock, SerialDevice, clock_window_option,
                             pyserial_missing, serial_options)
 
 MAX_LINE = 128
