@@ -8,6 +8,7 @@ Here the worker itself releases it in those cases.
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Callable, TypeVar
 
@@ -23,7 +24,8 @@ def open_within(open: Callable[[], T], timeout_s: float, *, release: Callable[[]
     """`open()`'s result, or its exception re-raised here, or OpenTimeout after `timeout_s`.
 
     `release()` runs in the worker when `open` raised or returned after the caller gave up;
-    an error from `release` is dropped, since there is no one left to tell.
+    an error from `release` is only logged (at debug level): there is no caller left to
+    tell, but a device that stays claimed should leave a trace of why.
     """
     outcome: dict[str, object] = {}
     abandoned = threading.Event()
@@ -42,8 +44,9 @@ def open_within(open: Callable[[], T], timeout_s: float, *, release: Callable[[]
                 return
         try:
             release()
-        except Exception:  # noqa: BLE001 - nothing more can be released
-            pass
+        except Exception as exc:  # noqa: BLE001 - nothing more can be released
+            logging.getLogger(__name__).debug("%s: release after a failed or late open "
+                                              "failed: %s", name, exc)
 
     worker = threading.Thread(target=run, name=name, daemon=True)
     worker.start()
