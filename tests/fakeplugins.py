@@ -10,8 +10,9 @@ import numpy as np
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
+from edge_agent.source_health import ArrivalMeter
 from edge_agent.types import (Event, Frame, Keypoint2D, Keypoints2D, PluginError, Point3D,
-                              Points3D, SourceEnded, SourceHealth, TrackerSample)
+                              Points3D, SourceEnded, TrackerSample)
 
 
 def min_jerk(t, t0, duration, distance):
@@ -55,6 +56,7 @@ class ScriptedSource:
         self.realtime = options["realtime"]
         self.k = 0
         self.opened = 0
+        self._arrivals = ArrivalMeter()
 
     def open(self):
         self.opened += 1
@@ -76,6 +78,7 @@ class ScriptedSource:
         img = np.zeros((48, 64, 3), np.uint8)
         f = Frame(img, t_ns, self.k, device_t_ns=t_ns - self.start_ns,
                   truth={"points_mm": self.hand.points(t_s)})
+        self._arrivals.arrived(t_ns)
         self.k += 1
         return f
 
@@ -83,8 +86,8 @@ class ScriptedSource:
         pass
 
     def health(self):
-        return SourceHealth(fps=self.fps, n_frames=self.k - len([d for d in self.drop if d < self.k]),
-                            n_dropped=len([d for d in self.drop if d < self.k]), last_frame_age_s=0.0)
+        dropped = sum(1 for d in self.drop if d < self.k)
+        return self._arrivals.health(self.k - dropped, dropped)
 
 
 class TruthDetector:
