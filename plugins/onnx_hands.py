@@ -60,9 +60,7 @@ def unavailable_reason() -> str | None:
     if missing:
         return (f"run edge-agent models provision (missing in {models.data_dir()}: "
                 f"{', '.join(missing)})")
-    from edge_agent.models.tflite_to_onnx import CONVERTER_VERSION
-
-    if models.converter_version() != CONVERTER_VERSION:
+    if models.out_of_date():
         return (f"run edge-agent models provision (the models in {models.data_dir()} were "
                 f"converted by another edge-agent version)")
     return None

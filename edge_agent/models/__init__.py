@@ -35,6 +35,10 @@ CATALOG: dict[str, str] = {
 
 MANIFEST = "manifest.json"
 
+#: Version of the ONNX files provisioning writes (the converter of `tflite_to_onnx.py` and
+#: the pixel-input fold of `pixel_input.py`): models written by another one are out of date.
+CONVERTER_VERSION = 3
+
 
 class ModelMissing(PluginError):
     """A model file is not in the models directory: the user has to provision first."""
@@ -77,6 +81,12 @@ def read_manifest(directory: str | Path | None = None) -> dict | None:
     except (OSError, ValueError):
         return None
     return manifest if isinstance(manifest, dict) else None
+
+
+def out_of_date(directory: str | Path | None = None) -> bool:
+    """Whether the models directory was provisioned by another converter version (or has no
+    manifest): its files would not be what this version's detectors expect."""
+    return converter_version(directory) != CONVERTER_VERSION
 
 
 def converter_version(directory: str | Path | None = None) -> int | None:

@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from . import CATALOG, MANIFEST, data_dir, read_manifest
+from . import CATALOG, CONVERTER_VERSION, MANIFEST, data_dir, read_manifest
 from .pixel_input import fold_pixel_input
-from .tflite_to_onnx import CONVERTER_VERSION, convert
+from .tflite_to_onnx import convert
 
 MEDIAPIPE_VERSION = "0.10.21"
 WHEEL_PREFIX = "mediapipe/modules/"

@@ -26,9 +26,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-#: Version of the ONNX files provisioning writes (this converter and the pixel-input fold of
-#: `pixel_input.py`): a manifest with another one makes the detector ask for provisioning.
-CONVERTER_VERSION = 3
+from . import CONVERTER_VERSION
+
 OPSET = 17
 
 _NHWC_TO_NCHW = (0, 3, 1, 2)
