@@ -127,8 +127,8 @@ class LandmarkModelAlone:
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         self.session = ort.InferenceSession(str(models.model_path("hand_landmark_lite.onnx")),
                                             options, providers=["CPUExecutionProvider"])
-        self.tensor = np.random.default_rng(0).integers(
-            0, 256, (1, 3, 224, 224)).astype(np.float32)
+        self.tensor = np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3),
+                                                        dtype=np.uint8)
 
     def detect(self, frame: Frame) -> Keypoints2D:
         self.session.run(None, {"input": self.tensor})

@@ -211,27 +211,22 @@ class OnnxHands:
 
 
 class Crop:
-    """The (1, 3, size, size) BGR pixel tensor of a ROI, as ImageToTensor makes it.
+    """The (1, size, size, 3) BGR byte tensor of a ROI, as ImageToTensor makes it.
 
-    The provisioned models take channels-first BGR values 0–255 (their [0, 1] RGB normalisation
-    is folded into the first convolution), so the crop is one affine warp and a copy per
-    channel (a strided uint8 → float32 copy of the whole patch at once takes 3x as long). Both
-    buffers (750 kB for the landmark model) are reused from frame to frame rather than
-    allocated and faulted in again each time; the tensor is valid until the next call, which
-    is all a session run needs.
+    The provisioned models take the crop's bytes as they are (their [0, 1] RGB normalisation is
+    folded into the first convolution, and the cast and channel reorder are in the graph), so
+    the crop is one affine warp into a buffer reused from frame to frame. The tensor is valid
+    until the next call, which is all a session run needs.
     """
 
     def __init__(self, size: int, border: int) -> None:
         self.size, self.border = size, border
-        self.patch = np.empty((size, size, 3), np.uint8)
-        self.tensor = np.empty((1, 3, size, size), np.float32)
+        self.tensor = np.empty((1, size, size, 3), np.uint8)
 
     def __call__(self, image: np.ndarray, roi: geo.Roi) -> np.ndarray:
-        patch = cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
-                               dst=self.patch, flags=cv2.INTER_LINEAR, borderMode=self.border,
-                               borderValue=(0, 0, 0))
-        for plane, channel in zip(self.tensor[0], cv2.split(patch)):
-            np.copyto(plane, channel)
+        cv2.warpAffine(image, geo.crop_matrix(roi, self.size), (self.size, self.size),
+                       dst=self.tensor[0], flags=cv2.INTER_LINEAR, borderMode=self.border,
+                       borderValue=(0, 0, 0))
         return self.tensor
 
 

@@ -105,7 +105,7 @@ def test_crop_and_projection_are_inverse(rotation):
 
 
 @pytest.mark.parametrize("border", [cv2.BORDER_REPLICATE, cv2.BORDER_CONSTANT])
-def test_crop_is_the_warp_as_a_channels_first_tensor(border):
+def test_crop_is_the_warp_as_a_batch_of_one(border):
     rng = np.random.default_rng(7)
     image = cv2.resize(photo("hand_side_src.jpg"), (320, 240))
     crop = onnx_hands.Crop(64, border)
@@ -115,8 +115,8 @@ def test_crop_is_the_warp_as_a_channels_first_tensor(border):
         expected = cv2.warpAffine(image, geo.crop_matrix(roi, 64), (64, 64),
                                   flags=cv2.INTER_LINEAR, borderMode=border)
         tensor = crop(image, roi)
-        assert tensor.shape == (1, 3, 64, 64) and tensor.dtype == np.float32
-        assert np.array_equal(tensor[0], expected.transpose(2, 0, 1).astype(np.float32)), roi
+        assert tensor.shape == (1, 64, 64, 3) and tensor.dtype == np.uint8
+        assert np.array_equal(tensor[0], expected), roi
 
 
 def test_rect_transformation_shifts_along_the_rotated_axis():

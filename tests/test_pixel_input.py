@@ -6,7 +6,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from edge_agent import models
-from edge_agent.models.pixel_input import fold_pixel_input
+from edge_agent.models.pixel_input import fold_pixel_input, take_image_bytes
 from edge_agent.models.provision import INPUT_LAYOUT, OUTPUT_NAMES, PIXEL_SCALE, SOURCES
 from edge_agent.models.tflite_to_onnx import convert
 
@@ -54,6 +54,21 @@ def test_a_model_the_fold_does_not_fit_is_refused(kw, message):
                          reverse_channels=True)
 
 
+def test_a_model_taking_image_bytes_equals_the_planar_float_one():
+    bgr = np.random.default_rng(3).integers(0, 256, (1, 8, 8, 3), dtype=np.uint8)
+    expected = run(conv_model(), np.ascontiguousarray(bgr.transpose(0, 3, 1, 2), np.float32))[0]
+    bytes_in = take_image_bytes(conv_model(), input_name="input")
+    shape = bytes_in.graph.input[0].type.tensor_type.shape
+    assert [d.dim_value for d in shape.dim] == [1, 8, 8, 3]
+    assert np.array_equal(run(bytes_in, bgr)[0], expected)
+
+
+def test_only_a_4d_float_input_can_take_image_bytes():
+    with pytest.raises(ValueError, match="no input 'pixels'"):
+        take_image_bytes(conv_model(), input_name="pixels")
+    with pytest.raises(ValueError, match="not a 4-D float"):
+        take_image_bytes(take_image_bytes(conv_model(), input_name="input"), input_name="input")
+
 @pytest.mark.parametrize("name", sorted(SOURCES))
 def test_the_provisioned_models_are_the_converted_ones_taking_pixels(tflite_originals, name):
     stem = name.removesuffix(".tflite")
@@ -63,8 +78,9 @@ def test_the_provisioned_models_are_the_converted_ones_taking_pixels(tflite_orig
                         input_names=["input"], graph_name=stem, input_layout=INPUT_LAYOUT)
     provisioned = ort.InferenceSession(str(models.model_path(f"{stem}.onnx")),
                                        providers=["CPUExecutionProvider"])
-    bgr = np.random.default_rng(2).integers(0, 256, (1, 3, size, size)).astype(np.float32)
-    expected = run(converted, np.ascontiguousarray(bgr[:, ::-1]) * np.float32(PIXEL_SCALE))
+    bgr = np.random.default_rng(2).integers(0, 256, (1, size, size, 3), dtype=np.uint8)
+    rgb = bgr[..., ::-1].transpose(0, 3, 1, 2).astype(np.float32) * np.float32(PIXEL_SCALE)
+    expected = run(converted, np.ascontiguousarray(rgb))
     got = provisioned.run(None, {"input": bgr})
     for e, g in zip(expected, got):
         assert np.abs(e - g).max() <= 1e-3 * max(1.0, float(np.abs(e).max()))

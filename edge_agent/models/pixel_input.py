@@ -3,9 +3,9 @@
 MediaPipe's hand models want RGB in [0, 1]; a camera frame is BGR bytes. Scaling by 1/255 and
 reversing the channels are linear, so they can be folded into the weights of every Conv that
 reads the input (`W'[:, c] = W[:, 2 - c] / 255`): the model then takes the BGR pixel values
-0–255, and the per-frame preprocessing shrinks to one copy from the crop into the tensor
-buffer. The result is the same function up to float rounding (checked against the unfolded
-model in the tests). Only a pure scale folds exactly: an offset would change what the zero
+0–255; `take_image_bytes` then makes it take the crop itself, the bytes OpenCV wrote. The
+result is the same function up to float rounding (checked against the unfolded model in the
+tests). Only a pure scale folds exactly: an offset would change what the zero
 padding of those convolutions stands for, so `fold_pixel_input` takes a scale and no offset.
 """
 
@@ -52,3 +52,36 @@ def _group(node) -> int:
         if attribute.name == "group":
             return attribute.i
     return 1
+
+
+def take_image_bytes(model, *, input_name: str):
+    """`model` (NCHW float input `input_name`) → the same model taking (N, H, W, C) uint8.
+
+    That is the crop exactly as `cv2.warpAffine` writes it, so the detector hands the session
+    its crop buffer and converts nothing. onnxruntime reads a channels-last Cast → Transpose
+    straight into its blocked convolution layout, which costs less than splitting the crop into
+    planes in numpy. The uint8 → float32 cast is exact, so nothing changes numerically.
+    """
+    from onnx import TensorProto, helper
+
+    graph = model.graph
+    inputs = [i for i in graph.input if i.name == input_name]
+    if not inputs:
+        raise ValueError(f"the model has no input {input_name!r}")
+    dims = [d.dim_value for d in inputs[0].type.tensor_type.shape.dim]
+    if len(dims) != 4 or inputs[0].type.tensor_type.elem_type != TensorProto.FLOAT:
+        raise ValueError(f"input {input_name!r} is not a 4-D float tensor")
+    planar, pixels = f"{input_name}_nchw", f"{input_name}_float"
+    for node in graph.node:
+        for k, name in enumerate(node.input):
+            if name == input_name:
+                node.input[k] = planar
+    graph.node.insert(0, helper.make_node("Transpose", [pixels], [planar], perm=[0, 3, 1, 2],
+                                          name=f"{input_name}_to_nchw"))
+    graph.node.insert(0, helper.make_node("Cast", [input_name], [pixels], to=TensorProto.FLOAT,
+                                          name=f"{input_name}_to_float"))
+    n, c, h, w = dims
+    inputs[0].CopyFrom(helper.make_tensor_value_info(input_name, TensorProto.UINT8,
+                                                     [n, h, w, c]))
+    return model
+

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 from . import CATALOG, CONVERTER_VERSION, MANIFEST, data_dir, read_manifest
-from .pixel_input import fold_pixel_input
+from .pixel_input import fold_pixel_input, take_image_bytes
 from .tflite_to_onnx import convert
 
 MEDIAPIPE_VERSION = "0.10.21"
@@ -55,10 +55,10 @@ OUTPUT_NAMES = {
     "hand_landmark": ["landmarks", "hand_presence", "handedness", "world_landmarks"],
 }
 
-#: The ONNX models take (1, 3, H, W) channels first (saving a transpose in the graph), and
-#: BGR pixel values 0–255: the models' own RGB-in-[0, 1] normalisation is folded into their
-#: first convolution, so the detector copies its crop into the tensor and nothing more.
-INPUT_LAYOUT = "nchw"
+#: The ONNX models take the crop as OpenCV writes it, (1, H, W, 3) BGR bytes: the models' own
+#: RGB-in-[0, 1] normalisation is folded into their first convolution, which onnxruntime
+#: feeds straight from the channels-last bytes, so the detector converts nothing.
+INPUT_LAYOUT = "nchw"  # what the fold needs; `take_image_bytes` then puts channels last
 PIXEL_SCALE = 1.0 / 255.0
 
 
@@ -156,10 +156,11 @@ def provision(*, directory: Path | None = None, from_wheel: Path | None = None,
         family = stem.rsplit("_", 1)[0]
         log(f"converting {name}")
         try:
-            model = fold_pixel_input(
+            model = take_image_bytes(fold_pixel_input(
                 convert(data, output_names=OUTPUT_NAMES[family], input_names=["input"],
                         graph_name=stem, input_layout=INPUT_LAYOUT),
-                input_name="input", scale=PIXEL_SCALE, reverse_channels=True)
+                input_name="input", scale=PIXEL_SCALE, reverse_channels=True),
+                input_name="input")
         except ValueError as exc:  # UnsupportedModel or no fold: only if the pinned bytes changed
             raise ProvisionError(f"{name}: {exc}") from None
         written[f"{stem}.onnx"] = model.SerializeToString()
