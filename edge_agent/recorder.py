@@ -36,7 +36,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -50,6 +50,9 @@ from .types import (CLINICAL_POINTS, ClockPair, DeviceLost, Event, Frame, Keypoi
                     PluginContext, PluginError, Points3D, SessionInfo, SourceEnded,
                     TrackerSample, TrialInfo, canonical_name)
 from .video import VideoSink
+
+if TYPE_CHECKING:
+    import sqlite_utils
 
 log = logging.getLogger(__name__)
 
@@ -192,13 +195,11 @@ class Recorder:
             # Capture starts at once, into the inbox: a camera's own queue is short.
             self._open_devices(ctx)
             self._start_capture()
-            self.session: SessionInfo = self.writer.run(lambda db: st.create_session(
-                db, subject=cfg.session.subject, config=cfg.snapshot(), plugins=plugins,
-                workdir=self.workdir))
+            self.session, self.video_dir = self.writer.run(
+                lambda db: self._open_session(db, plugins))
             info = source_health.report(self.source, "info")
             if info is not None:
                 self.writer.run(lambda db: st.set_source_info(db, self.session.id, info))
-            self.video_dir = self._make_video_dir()
             import scipy.signal  # noqa: F401 - the metrics' filter, loaded before a trial ends
             self.host.call_each("session_started", session=self.session, config=cfg.snapshot())
             self._on_ready()
@@ -225,14 +226,23 @@ class Recorder:
             emit_clock_pair=lambda p: self.inbox.put(("pair", p)),
             logger=logging.getLogger("edge_agent.plugin"))
 
-    def _make_video_dir(self) -> Path:
+    def _open_session(self, db: sqlite_utils.Database,
+                      plugins: list[dict[str, str]]) -> tuple[SessionInfo, Path]:
+        """The session row and its video folder, together: a folder that cannot be made
+        undoes the row (the store's call rolls back), so no session exists without one."""
+        cfg = self.config
+        session = st.create_session(db, subject=cfg.session.subject, config=cfg.snapshot(),
+                                    plugins=plugins, workdir=self.workdir)
+        return session, self._make_video_dir(session)
+
+    def _make_video_dir(self, session: SessionInfo) -> Path:
         """A folder of its own for this database's session: session ids restart in every
         database and several databases may share a folder (one per subject); the start time
         keeps a re-created database off the old one's videos. An existing folder is an error,
         so no video is ever overwritten."""
-        started = dt.datetime.fromisoformat(self.session.started_utc).astimezone(dt.timezone.utc)
+        started = dt.datetime.fromisoformat(session.started_utc).astimezone(dt.timezone.utc)
         path = (self.workdir / "videos" / self.config.store_path.stem
-                / f"session-{self.session.id}-{started:%Y%m%dT%H%M%SZ}")
+                / f"session-{session.id}-{started:%Y%m%dT%H%M%SZ}")
         try:
             path.mkdir(parents=True)
         except FileExistsError:

@@ -98,6 +98,32 @@ def test_run_commits_at_once_not_at_the_end_of_the_batch_interval(tmp_path):
     writer.close()
 
 
+
+def test_a_failing_call_undoes_its_own_writes_and_the_batch_keeps_the_rest(tmp_path):
+    from edge_agent.store import Writer
+    from edge_agent.store import store as st
+
+    writer = Writer(tmp_path / "calls.db", flush_interval_s=2.0)
+    session = writer.run(lambda db: st.create_session(db, subject="A", config={}, plugins=[],
+                                                      workdir=tmp_path))
+
+    def half_done(db):
+        st.create_session(db, subject="B", config={}, plugins=[], workdir=tmp_path)
+        raise OSError("no room for the videos")
+
+    writer.insert("events", {"session_id": session.id, "kind": "go", "t_ns": 1})
+    failed = writer.call(half_done)
+    writer.insert("events", {"session_id": session.id, "kind": "go", "t_ns": 2})
+    writer.flush()
+    with pytest.raises(OSError, match="no room"):
+        failed.result(timeout=5)
+    writer.close()
+    with Store(tmp_path / "calls.db") as store:
+        assert [s["subject"] for s in store.sessions()] == ["A"]
+        rows = store.db.execute("select t_ns from events where session_id = ? order by t_ns",
+                                [session.id]).fetchall()
+        assert [r[0] for r in rows] == [1, 2]
+
 def test_two_openers_at_once_apply_a_pending_migration_once(tmp_path, monkeypatch):
     """The second opener read the applied list before the first took the write lock; it must
     look again under the lock, not add the column a second time."""

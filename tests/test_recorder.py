@@ -397,6 +397,15 @@ def test_a_source_that_cannot_start_leaves_no_session(tmp_path, host):
         assert store.sessions() == []
 
 
+
+def test_a_video_folder_that_cannot_be_made_leaves_no_session(tmp_path, host):
+    (tmp_path / "videos").write_text("a file where the videos folder should be")
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=100, start_ns=0)
+    with pytest.raises(recorder_mod.RecorderError, match="cannot create the video folder"):
+        Recorder(cfg, host).run()
+    with Store(cfg.store_path) as store:
+        assert store.sessions() == []
+
 def test_two_databases_in_one_folder_keep_their_own_videos(tmp_path, host):
     paths = {}
     for name in ("P001.db", "P002.db"):

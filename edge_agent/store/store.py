@@ -229,7 +229,8 @@ class Writer:
             self._q.put(("insert_many", table, rows))
 
     def call(self, fn: Callable[[sqlite_utils.Database], Any]) -> Future:
-        """Run `fn(db)` in the writer's thread, inside the current batch's transaction."""
+        """Run `fn(db)` in the writer's thread, inside the current batch's transaction; if it
+        raises, its own writes are undone and the rest of the batch is kept."""
         fut: Future = Future()
         self._q.put(("call", fn, fut))
         return fut
@@ -303,10 +304,7 @@ class Writer:
                         self._db.conn.executemany(sql, [[r.get(c) for c in cols] for r in rows])
                     elif kind == "call":
                         _, fn, fut = item
-                        try:
-                            futures.append((fut, fn(self._db)))
-                        except Exception as exc:  # noqa: BLE001 - the caller sees it
-                            futures.append((fut, exc))
+                        futures.append((fut, self._call(fn)))
                 self._db.execute("commit")
             except sqlite3.Error as exc:
                 try:
@@ -326,6 +324,18 @@ class Writer:
                 item[2].set_exception(StoreError(self.error or "not run"))
         for done in flushes:
             done.set()
+
+    def _call(self, fn: Callable[[sqlite_utils.Database], Any]) -> Any:
+        """`fn(db)`'s result, or the exception it raised, having undone its writes: a call
+        that fails leaves nothing half-done in the batch that commits around it."""
+        self._db.execute("savepoint call")
+        try:
+            result = fn(self._db)
+        except Exception as exc:  # noqa: BLE001 - the caller sees it
+            self._db.execute("rollback to call")
+            result = exc
+        self._db.execute("release call")
+        return result
 
     @staticmethod
     def _group(batch: list[tuple]) -> Iterator[tuple]:
