@@ -7,11 +7,10 @@ Plugin tables are checked against the options that their provider declared.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 from .kinematics import KinematicsParams
 from .plugins import KINDS, Option, PluginHost
@@ -69,39 +68,23 @@ DEFAULT_STORE = "edge-agent.db"
 _DEFAULT_PLUGINS = {"source": "synthetic", "detector": "color-markers", "estimator": "marker-depth"}
 
 
-class _Range(NamedTuple):
-    """Where a numeric key makes sense. Outside it a value is a typo that would otherwise
-    pass the type check and fail only mid-recording (nan, inf or a filter order of -1 in
-    scipy; 1e300 s as nanoseconds in SQLite)."""
-
-    low: float
-    high: float
-    low_allowed: bool = True
-
-    def problem(self, key: str, value: float) -> str | None:
-        above = value >= self.low if self.low_allowed else value > self.low
-        if math.isfinite(value) and above and value <= self.high:
-            return None
-        floor = f"at least {self.low:g}" if self.low_allowed else f"above {self.low:g}"
-        return f"{key} must be {floor} and at most {self.high:g}, not {value!r}"
-
-
 #: A cutoff at or above half the frame rate leaves a signal unfiltered (`kinematics.lowpass`);
 #: this bound is half the fastest camera rate one could fit, 1000 fps.
 _MAX_CUTOFF_HZ = 500.0
-_KINEMATICS_RANGES = {
-    "wrist_cutoff_hz": _Range(0, _MAX_CUTOFF_HZ, low_allowed=False),
-    "digit_cutoff_hz": _Range(0, _MAX_CUTOFF_HZ, low_allowed=False),
-    "sparc_cutoff_hz": _Range(0, _MAX_CUTOFF_HZ, low_allowed=False),
-    "filter_order": _Range(1, 10),
-    "max_gap_s": _Range(0, 60),
-    "onset_speed_mm_s": _Range(0, 10_000, low_allowed=False),
-    "onset_hold_s": _Range(0, 10),
+_KINEMATICS_BOUNDS = {
+    "wrist_cutoff_hz": {"above": 0, "at_most": _MAX_CUTOFF_HZ},
+    "digit_cutoff_hz": {"above": 0, "at_most": _MAX_CUTOFF_HZ},
+    "sparc_cutoff_hz": {"above": 0, "at_most": _MAX_CUTOFF_HZ},
+    "filter_order": {"at_least": 1, "at_most": 10},
+    "max_gap_s": {"at_least": 0, "at_most": 60},
+    "onset_speed_mm_s": {"above": 0, "at_most": 10_000},
+    "onset_hold_s": {"at_least": 0, "at_most": 10},
 }
 #: The pre-roll's frames wait in memory for GO (55 MB a second at 640x480, 60 fps).
-_SESSION_RANGES = {
-    "trial_duration_s": _Range(0, 3600, low_allowed=False),
-    "pre_roll_s": _Range(0, 10),
+_SESSION_BOUNDS = {
+    "trials": {"at_least": 1},
+    "trial_duration_s": {"above": 0, "at_most": 3600},
+    "pre_roll_s": {"at_least": 0, "at_most": 10},
 }
 
 
@@ -144,14 +127,12 @@ def parse(raw: dict[str, Any], host: PluginHost, *, path: Path | None = None,
                 for i, t in enumerate(_array(raw, "tracker", where))]
 
     kin_raw = _table(raw, "kinematics", where)
-    _check_keys(kin_raw, _dataclass_options(KinematicsParams), "kinematics", where)
-    _check_ranges(kin_raw, _KINEMATICS_RANGES, "kinematics", where)
+    _check_keys(kin_raw, _dataclass_options(KinematicsParams, _KINEMATICS_BOUNDS),
+                "kinematics", where)
     session_raw = _table(raw, "session", where)
-    _check_keys(session_raw, _dataclass_options(SessionSettings), "session", where)
-    _check_ranges(session_raw, _SESSION_RANGES, "session", where)
+    _check_keys(session_raw, _dataclass_options(SessionSettings, _SESSION_BOUNDS), "session",
+                where)
     session = SessionSettings(**session_raw)
-    if session.trials is not None and session.trials < 1:
-        raise ConfigError(f"{where}: [session] trials must be at least 1")
     kiosk_raw = _table(raw, "kiosk", where)
     _check_keys(kiosk_raw, _dataclass_options(KioskSettings), "kiosk", where)
     log_raw = _table(raw, "log", where)
@@ -223,13 +204,6 @@ def _check_keys(table: dict, schema: dict[str, Option], label: str, where: str,
             raise ConfigError(f"{where}: [{label}] {problem}")
 
 
-def _check_ranges(table: dict, ranges: dict[str, _Range], label: str, where: str) -> None:
-    for key, value in table.items():
-        problem = ranges[key].problem(key, value) if key in ranges else None
-        if problem:
-            raise ConfigError(f"{where}: [{label}] {problem}")
-
-
 def _table(raw: dict, name: str, where: str) -> dict:
     value = raw.get(name, {})
     if not isinstance(value, dict):
@@ -246,12 +220,15 @@ def _array(raw: dict, name: str, where: str) -> list:
     return value
 
 
-def _dataclass_options(cls: type) -> dict[str, Option]:
+def _dataclass_options(cls: type, bounds: dict[str, dict[str, float]] | None = None,
+                       ) -> dict[str, Option]:
+    """The fields of a settings dataclass as options, with `bounds` (Option's keywords) on
+    the numeric ones where a value outside would pass the type check and fail later."""
     hints = {"float": float, "int": int, "str": str, "bool": bool}
     out = {}
     for f in dataclasses.fields(cls):
         t = hints.get(str(f.type).split(" ")[0].split("|")[0].strip(), str)
-        out[f.name] = Option(t, f.default)
+        out[f.name] = Option(t, f.default, **(bounds or {}).get(f.name, {}))
     return out
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Protocol
@@ -32,14 +33,20 @@ _MISSING = object()
 class Option:
     """One plugin option as it may appear in the config table of that plugin.
 
-    `choices` lists the allowed values of an enumerated option; the config and
-    `Provider.create` both check type and choices, so a plugin need not repeat them.
+    `choices` lists the allowed values of an enumerated option, and `at_least`/`above`/
+    `at_most` bound a numeric value; the config and `Provider.create` both check type, choices
+    and bounds, so a plugin need not repeat them. A bounded value must also be finite: nan or
+    inf would pass any type check and fail only mid-recording (a filter of order -1 in scipy,
+    1e300 s as nanoseconds in SQLite).
     """
 
     type: type | tuple[type, ...]
     default: Any = _MISSING
     help: str = ""
     choices: tuple[Any, ...] | None = None
+    at_least: float | None = None
+    above: float | None = None
+    at_most: float | None = None
 
     @property
     def required(self) -> bool:
@@ -56,7 +63,21 @@ class Option:
         if self.choices is not None and value not in self.choices:
             return (f"{name} must be one of {', '.join(map(repr, self.choices))}, "
                     f"not {value!r}")
+        if self._bounds() and _is(value, float) and not self._within(value):
+            return f"{name} must be {' and '.join(self._bounds())}, not {value!r}"
         return None
+
+    def _bounds(self) -> list[str]:
+        return [f"{word} {bound:g}" for word, bound in (("at least", self.at_least),
+                                                       ("above", self.above),
+                                                       ("at most", self.at_most))
+                if bound is not None]
+
+    def _within(self, value: float) -> bool:
+        return (math.isfinite(value)
+                and (self.at_least is None or value >= self.at_least)
+                and (self.above is None or value > self.above)
+                and (self.at_most is None or value <= self.at_most))
 
 
 def _is(value: Any, t: type) -> bool:

@@ -29,29 +29,26 @@ OPTIONS = {
     "model": Option(str, "lite", "palm and landmark models: lite (fast) or full",
                     choices=MODELS),
     "max_hands": Option(int, 1, "hands looked for at once; the one reported is chosen by "
-                                "`hand`"),
+                                "`hand`", at_least=1),
     "tracking": Option(bool, True, "reuse the last frame's landmarks as the next ROI; false "
                                    "runs palm detection on every frame"),
-    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold"),
+    "min_detection_confidence": Option(float, 0.5, "palm detection score threshold",
+                                       at_least=0, at_most=1),
     "min_tracking_confidence": Option(float, 0.5, "hand presence threshold: below it the hand "
-                                                  "is dropped and palm detection runs again"),
+                                                  "is dropped and palm detection runs again",
+                                      at_least=0, at_most=1),
     "hand": Option(str, "any", "which hand to report: any (the largest), left or right (the "
                                "subject's, camera image not mirrored)", choices=HANDS),
 }
 
 
 def check_options(options: dict[str, Any], owner: str) -> None:
-    """The range checks of the shared options (the Option types and choices are checked
+    """The check across the shared options (each one's type, choices and bounds are checked
     by the host)."""
-    if options["max_hands"] < 1:
-        raise PluginError(f"{owner}: max_hands must be at least 1")
     if options["hand"] != "any" and options["max_hands"] < 2:
         # with one hand looked for, the other hand may be the one found, and then dropped
         raise PluginError(f"{owner}: hand = {options['hand']!r} needs max_hands = 2, so that "
                           f"both hands are looked for and the {options['hand']} one is kept")
-    for key in ("min_detection_confidence", "min_tracking_confidence"):
-        if not 0.0 <= options[key] <= 1.0:
-            raise PluginError(f"{owner}: {key} must be within [0, 1]")
 
 
 Hand = TypeVar("Hand")

@@ -42,7 +42,8 @@ _SAME_HAND_IOU = 0.5
 
 OPTIONS = {
     **hand_common.OPTIONS,
-    "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session"),
+    "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session",
+                               at_least=1),
 }
 
 
@@ -98,7 +99,7 @@ class OnnxHands:
     """One palm-detector and one landmark session; keeps the ROIs it is tracking."""
 
     def __init__(self, options: dict[str, Any], ctx: Any = None) -> None:
-        _check(options)
+        hand_common.check_options(options, "onnx-hands")
         reason = unavailable_reason()
         if reason:
             raise PluginError(f"onnx-hands: {reason}")
@@ -243,9 +244,3 @@ def associate(rois: list[geo.Roi]) -> list[geo.Roi]:
 def pick_hand(hands: list[Hand], which: str) -> Hand | None:
     return hand_common.pick_hand(hands, which, side=lambda h: h.side,
                                  area_px2=lambda h: float(np.prod(np.ptp(h.landmarks, axis=0))))
-
-
-def _check(options: dict[str, Any]) -> None:
-    hand_common.check_options(options, "onnx-hands")
-    if options["intra_op_threads"] < 1:
-        raise PluginError("onnx-hands: intra_op_threads must be at least 1")

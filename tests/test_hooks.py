@@ -9,6 +9,7 @@ import click
 import pytest
 
 from edge_agent import hookspecs
+from edge_agent.config import ConfigError, plugin_table
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option, PluginHost, StrictPluginError
 from edge_agent.types import PluginError
@@ -70,6 +71,28 @@ def test_option_types_and_choices_are_checked_on_create():
     with pytest.raises(PluginError, match="cam: n: expected int, got str"):
         p.create({"n": "2"}, None)
 
+
+
+@pytest.mark.parametrize("value, message", [
+    (0.0, "cam: gain must be above 0 and at most 8, not 0.0"),
+    (9, "cam: gain must be above 0 and at most 8, not 9"),
+    (float("nan"), "cam: gain must be above 0 and at most 8, not nan"),
+    (float("inf"), "cam: gain must be above 0 and at most 8, not inf"),
+])
+def test_option_bounds_are_checked_on_create_and_need_a_finite_value(value, message):
+    host = _host_with(register_sources=lambda register: register(
+        "cam", _Thing, options={"gain": Option(float, 1.0, above=0, at_most=8)}))
+    p = host.get("source", "cam")
+    assert p.create({"gain": 8}, None).options == {"gain": 8}
+    with pytest.raises(PluginError, match=f"^{message}$"):
+        p.create({"gain": value}, None)
+
+
+def test_option_bounds_of_a_plugin_are_config_errors(tmp_path):
+    host = _host_with(register_sources=lambda register: register(
+        "cam", _Thing, options={"queue": Option(int, 4, at_least=1)}))
+    with pytest.raises(ConfigError, match=r"\[source\] queue must be at least 1, not 0"):
+        plugin_table({"plugin": "cam", "queue": 0}, "source", "source", host, "agent.toml")
 
 def test_hook_register_sources():
     test_register_hooks_offer_providers_with_origin("source")

@@ -80,14 +80,16 @@ def test_takes_the_options_and_defaults_of_onnx_hands(provider):
                                    if k != "intra_op_threads"}
 
 
-@pytest.mark.parametrize("bad, message", [
-    ({"max_hands": 0}, "max_hands must be at least 1"),
-    ({"hand": "left"}, "hand = 'left' needs max_hands = 2"),
-    ({"min_tracking_confidence": -0.1}, "min_tracking_confidence must be within"),
-])
-def test_bad_options_are_plugin_errors(provider, bad, message):
-    with pytest.raises(PluginError, match=message):
-        mph.MediaPipeHands({**provider.defaults(), **bad}, None)
+def test_a_hand_side_needs_both_hands_looked_for(provider):
+    with pytest.raises(PluginError, match="hand = 'left' needs max_hands = 2"):
+        mph.MediaPipeHands({**provider.defaults(), "hand": "left"}, None)
+
+
+def test_options_are_bounded_as_onnx_hands_are(provider):
+    assert (provider.options["min_tracking_confidence"].problem("min_tracking_confidence", -0.1)
+            == "min_tracking_confidence must be at least 0 and at most 1, not -0.1")
+    assert provider.options["max_hands"].problem("max_hands", 0) == \
+        "max_hands must be at least 1, not 0"
 
 
 def test_model_and_hand_are_enumerated_options(provider):

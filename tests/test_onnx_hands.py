@@ -165,15 +165,21 @@ def test_models_from_another_converter_version_are_unavailable(monkeypatch, tmp_
     assert "another edge-agent version" in onnx_hands.unavailable_reason()
 
 
-@pytest.mark.parametrize("bad,message", [
-    ({"max_hands": 0}, "max_hands must be at least 1"),
-    ({"hand": "right"}, "hand = 'right' needs max_hands = 2"),
-    ({"min_detection_confidence": 1.5}, "min_detection_confidence must be within"),
-    ({"intra_op_threads": 0}, "intra_op_threads must be at least 1"),
+def test_a_hand_side_needs_both_hands_looked_for():
+    with pytest.raises(PluginError, match="hand = 'right' needs max_hands = 2"):
+        onnx_hands.OnnxHands(options(hand="right"))
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("max_hands", 0, "max_hands must be at least 1, not 0"),
+    ("min_detection_confidence", 1.5,
+     "min_detection_confidence must be at least 0 and at most 1, not 1.5"),
+    ("min_tracking_confidence", -0.1,
+     "min_tracking_confidence must be at least 0 and at most 1, not -0.1"),
+    ("intra_op_threads", 0, "intra_op_threads must be at least 1, not 0"),
 ])
-def test_bad_options_are_named(bad, message):
-    with pytest.raises(PluginError, match=message):
-        onnx_hands.OnnxHands(options(**bad))
+def test_options_out_of_their_bounds_are_named(key, value, message):
+    assert onnx_hands.OPTIONS[key].problem(key, value) == message
 
 
 def test_model_and_hand_are_enumerated_options():

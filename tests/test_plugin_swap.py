@@ -109,6 +109,13 @@ def test_markers_cannot_feed_hand_pnp(host):
         config.parse(_raw("brightest-spot", "finger-pnp"), host)
 
 
+
+def test_a_third_party_option_out_of_its_bounds_is_a_config_error(host):
+    with pytest.raises(ConfigError, match=r"\[detector\] threshold must be at least 0 and at "
+                                          r"most 255, not 300"):
+        config.parse({"detector": {"plugin": "brightest-spot", "threshold": 300},
+                      "estimator": {"plugin": "stereo-depth"}}, host)
+
 def test_third_party_detector_runs_with_a_builtin_estimator(host, tmp_path):
     cfg = config.parse({"detector": {"plugin": "brightest-spot", "name": "index_tip"},
                         "estimator": {"plugin": "stereo-depth"}}, host)

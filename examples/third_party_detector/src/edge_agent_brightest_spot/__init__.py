@@ -18,9 +18,11 @@ __version__ = "0.1.0"
 
 OPTIONS = {
     "name": Option(str, "index_tip", "keypoint name to report the spot as"),
-    "threshold": Option(int, 240, "grey level (0-255) a pixel must reach to be part of the spot"),
-    "blur_px": Option(int, 3, "Gaussian blur kernel (odd, px) against single hot pixels; 1 = none"),
-    "min_area_px": Option(int, 5, "smaller bright blobs are noise"),
+    "threshold": Option(int, 240, "grey level a pixel must reach to be part of the spot",
+                        at_least=0, at_most=255),
+    "blur_px": Option(int, 3, "Gaussian blur kernel (odd, px) against single hot pixels; 1 = none",
+                      at_least=1),
+    "min_area_px": Option(int, 5, "smaller bright blobs are noise", at_least=1),
 }
 
 
@@ -32,12 +34,9 @@ def register_detectors(register):
 
 class BrightestSpot:
     def __init__(self, options, ctx):
-        if not 0 <= options["threshold"] <= 255:
-            raise PluginError("brightest-spot: threshold must be within 0-255")
-        if options["blur_px"] < 1 or options["blur_px"] % 2 == 0:
-            raise PluginError("brightest-spot: blur_px must be an odd number >= 1")
-        if options["min_area_px"] < 1:
-            raise PluginError("brightest-spot: min_area_px must be at least 1")
+        # the host has checked each option's type and bounds; oddness is this plugin's own rule
+        if options["blur_px"] % 2 == 0:
+            raise PluginError("brightest-spot: blur_px must be odd")
         self.options = options
 
     def detect(self, frame: Frame) -> Keypoints2D:
