@@ -175,30 +175,27 @@ class Unwrapper:
     """Turn a wrapping ``bits``-bit counter into a monotonic integer.
 
     The wrap count is chosen so that the unwrapped value is closest to what the host clock
-    predicts from the last plausible value: a plain "it went backwards, so it wrapped" rule
-    would shift every later value by a whole period after one corrupted reading. A value that
-    `Continuity` rejects is returned but not remembered: one half a period off (bit 31 flipped)
-    would otherwise make the wrap of the next good value a coin toss.
+    predicts from the reference of `continuity`, the one its `ClockFit` judges the values by
+    (`ClockFit.continuity`): a plain "it went backwards, so it wrapped" rule would shift every
+    later value by a whole period after one corrupted reading. The unwrapper judges nothing
+    itself. A value the fit rejects does not move the reference, so one half a period off (bit
+    31 flipped) cannot make the wrap of the next good value a coin toss; and values that keep
+    disagreeing with the reference are unwrapped against their own run, so that they can
+    replace it.
     """
 
-    def __init__(self, bits: int = 32, units_per_s: float = 1e6) -> None:
+    def __init__(self, bits: int, continuity: Continuity) -> None:
         self.period = 1 << bits
-        self.units_per_ns = units_per_s / 1e9
-        self._continuity = Continuity(1e9 / units_per_s)
-
-    def reset(self) -> None:
-        self._continuity.reset()
+        self.continuity = continuity
+        self.units_per_ns = 1.0 / continuity.ns_per_unit
 
     def unwrap(self, raw: int, host_ns: int) -> int:
         if not 0 <= raw < self.period:
             raise ValueError(f"counter value {raw} outside 0..{self.period - 1}")
-        c = self._continuity
+        c = self.continuity
         value = self._nearest(raw, host_ns, c.reference)
         if c.run is not None and not c.plausible(value, host_ns):
-            # The reference may be the bad value: unwrap the values that disagree with it
-            # consistently among themselves, so that they can replace it.
             value = self._nearest(raw, host_ns, c.run)
-        c.judge(value, host_ns)
         return value
 
     def _nearest(self, raw: int, host_ns: int, reference: Pair | None) -> int:
@@ -234,12 +231,13 @@ class ClockFit:
         # least one bin; adjacent minima can be a few µs of device time apart.
         self.min_bins = max(4, min_bins)
         self.n_probes = n_probes
-        self._continuity = Continuity(self.nominal)
+        #: judges every pair; an `Unwrapper` of the same counter reads its reference
+        self.continuity = Continuity(self.nominal)
         self.reset()
 
     def reset(self) -> None:
         """Forget everything: the device may have restarted its clock."""
-        self._continuity.reset()
+        self.continuity.reset()
         self.n_pairs = 0
         self.n_probes_seen = 0
         self.n_rejected = 0
@@ -266,7 +264,7 @@ class ClockFit:
         were the odd ones out), the line is fitted afresh from this pair on.
         """
         self.n_pairs += 1
-        verdict = self._continuity.judge(device, host_ns)
+        verdict = self.continuity.judge(device, host_ns)
         if verdict == "rejected":
             self.n_rejected += 1
             return verdict
@@ -387,7 +385,7 @@ class ClockFit:
 
     def plausible(self, device: float, host_ns: int) -> bool:
         """Could the device have read `device` at `host_ns`? (See `Continuity`.)"""
-        return self._continuity.plausible(device, host_ns)
+        return self.continuity.plausible(device, host_ns)
 
     @property
     def drift_ppm(self) -> float:

@@ -90,14 +90,14 @@ class DeviceClock:
     def __init__(self, device: SerialDevice, units_per_s: float, window_s: float) -> None:
         self.device = device
         self.fit = ClockFit(1e9 / units_per_s, window_s=window_s)
-        self.unwrapper = Unwrapper(32, units_per_s)
+        self.unwrapper = Unwrapper(32, self.fit.continuity)
 
     def reset(self) -> None:
         """A new connection may be a restarted device: its counter starts over."""
         self.fit.reset()
-        self.unwrapper.reset()
 
     def unwrap(self, counter: int, read_ns: int) -> int:
+        """The counter unwrapped against the fit's reference; `read` then judges it."""
         return self.unwrapper.unwrap(counter, read_ns)
 
     def read(self, device_t: int, read_ns: int) -> Verdict:

@@ -13,8 +13,22 @@ WRAP = 1 << 32
 H0 = 5 * 10**13  # a plausible monotonic_ns a few hours after boot
 
 
+class _Counter:
+    """A µs counter as a device's clock reads it: unwrapped against the fit's reference, then
+    judged by the fit."""
+
+    def __init__(self) -> None:
+        self.fit = ClockFit(1000.0)
+        self.unwrapper = Unwrapper(32, self.fit.continuity)
+
+    def unwrap(self, raw: int, host_ns: int) -> int:
+        value = self.unwrapper.unwrap(raw, host_ns)
+        self.fit.add(value, host_ns)
+        return value
+
+
 def test_unwrap_crosses_the_wrap_and_survives_long_pauses():
-    uw = Unwrapper(32, 1e6)
+    uw = _Counter()
     start = WRAP - 1_500_000  # wraps 1.5 s in
     truth = [start + i * 100_000 for i in range(120)]
     got = [uw.unwrap(t % WRAP, H0 + i * 100_000_000) for i, t in enumerate(truth)]
@@ -27,7 +41,7 @@ def test_unwrap_crosses_the_wrap_and_survives_long_pauses():
 
 
 def test_a_corrupted_value_does_not_shift_later_values():
-    uw = Unwrapper(32, 1e6)
+    uw = _Counter()
     base = WRAP - 1000
     assert uw.unwrap(base, H0) == base
     uw.unwrap(12345, H0 + 1_000_000)  # garbage that looks like a wrap
@@ -37,7 +51,7 @@ def test_a_corrupted_value_does_not_shift_later_values():
 
 def test_unwrap_rejects_out_of_range():
     with pytest.raises(ValueError):
-        Unwrapper(32).unwrap(WRAP, H0)
+        _Counter().unwrap(WRAP, H0)
 
 
 def _simulate(fit: ClockFit, *, seconds: float, rate_hz: float, drift_ppm: float,
@@ -124,7 +138,7 @@ def test_frame_counter_units():
 
 
 def test_a_bit_31_flip_does_not_shift_later_values():
-    uw = Unwrapper(32, 1e6)
+    uw = _Counter()
     assert uw.unwrap(1000, H0) == 1000
     uw.unwrap(2000 + (1 << 31), H0 + 1_000_000)  # half a period off: the wrap is a coin toss
     # Read 50 µs late, the next good value would be a period off if the flip were remembered.
@@ -132,7 +146,7 @@ def test_a_bit_31_flip_does_not_shift_later_values():
 
 
 def test_values_that_outvote_a_bad_reference_replace_it():
-    uw = Unwrapper(32, 1e6)
+    uw = _Counter()
     uw.unwrap((1 << 31) + 1000, H0 + 1_025_000)  # a first value half a period off
     # Read alternately 25 µs earlier and later than it: each value, predicted from it, is
     # just under or just over half a period away, so its nearest wrap flips back and forth.
