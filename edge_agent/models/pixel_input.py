@@ -58,9 +58,9 @@ def take_image_bytes(model, *, input_name: str):
     """`model` (NCHW float input `input_name`) → the same model taking (N, H, W, C) uint8.
 
     That is the crop exactly as `cv2.warpAffine` writes it, so the detector hands the session
-    its crop buffer and converts nothing. onnxruntime reads a channels-last Cast → Transpose
-    straight into its blocked convolution layout, which costs less than splitting the crop into
-    planes in numpy. The uint8 → float32 cast is exact, so nothing changes numerically.
+    its crop buffer and converts nothing: the Transpose to channels first and the cast in the
+    graph cost less than splitting the crop into planes in numpy. The uint8 → float32 cast is
+    exact, so nothing changes numerically.
     """
     from onnx import TensorProto, helper
 
@@ -75,11 +75,12 @@ def take_image_bytes(model, *, input_name: str):
     for node in graph.node:
         for k, name in enumerate(node.input):
             if name == input_name:
-                node.input[k] = planar
-    graph.node.insert(0, helper.make_node("Transpose", [pixels], [planar], perm=[0, 3, 1, 2],
-                                          name=f"{input_name}_to_nchw"))
-    graph.node.insert(0, helper.make_node("Cast", [input_name], [pixels], to=TensorProto.FLOAT,
+                node.input[k] = pixels
+    # reordered as bytes, then cast: a quarter of the memory to move
+    graph.node.insert(0, helper.make_node("Cast", [planar], [pixels], to=TensorProto.FLOAT,
                                           name=f"{input_name}_to_float"))
+    graph.node.insert(0, helper.make_node("Transpose", [input_name], [planar],
+                                          perm=[0, 3, 1, 2], name=f"{input_name}_to_nchw"))
     n, c, h, w = dims
     inputs[0].CopyFrom(helper.make_tensor_value_info(input_name, TensorProto.UINT8,
                                                      [n, h, w, c]))
