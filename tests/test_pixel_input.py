@@ -16,11 +16,13 @@ def run(model, x):
     return session.run(None, {"input": x})
 
 
-def conv_model(*, group=1, first_op="Conv", channels=3):
+def conv_model(*, group=1, first_op="Conv", channels=3, strides=(1, 1), pads=(1, 1, 1, 1),
+               **conv_attrs):
     rng = np.random.default_rng(0)
     weight = rng.normal(size=(4 * group, channels // group, 3, 3)).astype(np.float32)
     bias = rng.normal(size=(4 * group,)).astype(np.float32)
-    nodes = [helper.make_node("Conv", ["x0", "w", "b"], ["y"], pads=[1, 1, 1, 1], group=group)]
+    nodes = [helper.make_node("Conv", ["x0", "w", "b"], ["y"], group=group, strides=strides,
+                              **({"pads": pads} if pads else {}), **conv_attrs)]
     if first_op == "Conv":
         nodes[0].input[0] = "input"
     else:
@@ -54,13 +56,32 @@ def test_a_model_the_fold_does_not_fit_is_refused(kw, message):
                          reverse_channels=True)
 
 
-def test_a_model_taking_image_bytes_equals_the_planar_float_one():
+@pytest.mark.parametrize("conv", [
+    {},
+    {"strides": (2, 2), "pads": (0, 0, 1, 1)},  # TFLite's SAME at stride 2: pad after only
+    {"strides": (1, 2), "pads": (2, 1, 0, 3)},
+])
+def test_a_model_taking_image_bytes_equals_the_planar_float_one(conv):
     bgr = np.random.default_rng(3).integers(0, 256, (1, 8, 8, 3), dtype=np.uint8)
-    expected = run(conv_model(), np.ascontiguousarray(bgr.transpose(0, 3, 1, 2), np.float32))[0]
-    bytes_in = take_image_bytes(conv_model(), input_name="input")
+    planar = np.ascontiguousarray(bgr.transpose(0, 3, 1, 2), np.float32)
+    expected = run(conv_model(**conv), planar)[0]
+    bytes_in = take_image_bytes(conv_model(**conv), input_name="input")
     shape = bytes_in.graph.input[0].type.tensor_type.shape
     assert [d.dim_value for d in shape.dim] == [1, 8, 8, 3]
-    assert np.array_equal(run(bytes_in, bgr)[0], expected)
+    got = run(bytes_in, bgr)[0]
+    assert got.shape == expected.shape
+    assert np.abs(got - expected).max() < 1e-4 * np.abs(expected).max()
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"first_op": "Relu"}, "feeds Relu"),
+    ({"group": 3}, "grouped or dilated"),
+    ({"dilations": (2, 2)}, "grouped or dilated"),
+    ({"pads": None, "auto_pad": "SAME_UPPER"}, "pads automatically"),
+])
+def test_only_a_plain_conv_can_read_image_bytes(kw, message):
+    with pytest.raises(ValueError, match=message):
+        take_image_bytes(conv_model(**kw), input_name="input")
 
 
 def test_only_a_4d_float_input_can_take_image_bytes():
@@ -68,6 +89,7 @@ def test_only_a_4d_float_input_can_take_image_bytes():
         take_image_bytes(conv_model(), input_name="pixels")
     with pytest.raises(ValueError, match="not a 4-D float"):
         take_image_bytes(take_image_bytes(conv_model(), input_name="input"), input_name="input")
+
 
 @pytest.mark.parametrize("name", sorted(SOURCES))
 def test_the_provisioned_models_are_the_converted_ones_taking_pixels(tflite_originals, name):

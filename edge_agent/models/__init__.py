@@ -37,7 +37,7 @@ MANIFEST = "manifest.json"
 
 #: Version of the ONNX files provisioning writes (the converter of `tflite_to_onnx.py` and
 #: the pixel-input fold of `pixel_input.py`): models written by another one are out of date.
-CONVERTER_VERSION = 5
+CONVERTER_VERSION = 6
 
 
 class ModelMissing(PluginError):
