@@ -96,7 +96,12 @@ def estimate_offset(cam: Series, em: Series, max_offset_s: float = 0.5, step_s: 
         if r > best_r:
             best, best_r = float(off), r
     if not np.isfinite(best_r):
-        raise CompareInputError("camera and EM data do not overlap within ±0.5 s")
+        raise CompareInputError(f"camera and EM data do not overlap within ±{max_offset_s:g} s")
+    if abs(best) > max_offset_s - step_s / 2:
+        # the correlation still rises at the edge: the true offset lies beyond the search
+        raise CompareInputError(f"wrist speed correlates best at the edge of the "
+                                f"±{max_offset_s:g} s search ({best:+g} s), so the offset is "
+                                "likely outside it; give it with --offset-s")
     return round(best, 6)
 
 
@@ -116,13 +121,20 @@ def agreement(cam: np.ndarray, ref: np.ndarray) -> dict[str, float | int | None]
 def compare(cam: Series, em: Series, offset_s: float | None = None) -> dict:
     if offset_s is None:
         offset_s = estimate_offset(cam, em)
+    elif not math.isfinite(offset_s):
+        raise CompareInputError(f"--offset-s must be a finite number, not {offset_s}")
     t_em = cam.t_s + offset_s
     em_at = lambda x: kin.sample_at(em.t_s, x, t_em, clamp=False)  # noqa: E731
-    return {
+    result = {
         "offset_s": offset_s,
         "aperture_mm": agreement(cam.aperture_mm, em_at(em.aperture_mm)),
         "wrist_speed_mm_s": agreement(cam.wrist_speed_mm_s, em_at(em.wrist_speed_mm_s)),
     }
+    if result["aperture_mm"]["n"] == 0 and result["wrist_speed_mm_s"]["n"] == 0:
+        raise CompareInputError(f"camera and EM data do not overlap at offset {offset_s:g} s "
+                                f"(camera {cam.t_s.min():g}–{cam.t_s.max():g} s, EM "
+                                f"{em.t_s.min():g}–{em.t_s.max():g} s)")
+    return result
 
 
 def _rows(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict[str, str]]]:
@@ -145,6 +157,12 @@ def _num(row: dict[str, str], key: str, path: Path, line: int, missing: bool = F
     if value == "" and missing:
         return math.nan
     try:
-        return float(value)
+        number = float(value)
     except ValueError:
         raise CompareInputError(f"{path}: line {line}: {key} is not a number: {value!r}") from None
+    if not math.isfinite(number):
+        # nan or inf would drop a whole series or break the time axis further on
+        blank = " (a missing value is an empty cell)" if missing else ""
+        raise CompareInputError(f"{path}: line {line}: {key} is not a finite number: "
+                                f"{value!r}{blank}")
+    return number

@@ -139,7 +139,9 @@ def find_onset_offset(t_s: np.ndarray, speed: np.ndarray, go_s: float,
     if len(t_s) < 2:
         return None, None
     dt = t_s[1] - t_s[0]
-    hold = max(1, int(math.ceil(params.onset_hold_s / dt - 1e-9)))
+    # k samples in a row span (k - 1) * dt: staying above for the hold time needs one more
+    # than the hold in frames (4 at 60 fps for 50 ms, so a 33 ms twitch is no onset)
+    hold = int(math.ceil(params.onset_hold_s / dt - 1e-9)) + 1
     above = np.where(np.isfinite(speed), speed > params.onset_speed_mm_s, False)
     below = np.where(np.isfinite(speed), speed < params.onset_speed_mm_s, False)
     start = int(np.searchsorted(t_s, go_s))

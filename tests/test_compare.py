@@ -71,3 +71,50 @@ def test_malformed_em_csv_names_the_line(tmp_path):
     res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em", bad,
                                    "--out", tmp_path / "r.json"])
     assert res.exit_code == 2 and "line 6: x_mm is not a number" in res.output
+
+
+@pytest.mark.parametrize("which, line, message", [
+    ("em", "nan,wrist,0,0,0,1,0,0,0", "line 6: t_s is not a finite number: 'nan'"),
+    ("em", "0.04,index_tip,inf,0,0,1,0,0,0", "line 6: x_mm is not a finite number: 'inf'"),
+    ("cam", None, "t_s is not a finite number: 'nan'"),
+])
+def test_non_finite_numbers_are_named_not_dropped(tmp_path, which, line, message):
+    """A nan time dropped the whole aperture comparison (or was a traceback) with exit 0."""
+    write_cam(tmp_path / "cam.csv")
+    write_em(tmp_path / "em.csv", 0.0)
+    path = tmp_path / f"{which}.csv"
+    lines = path.read_text().splitlines()
+    if which == "cam":
+        first = lines[5].split(",")
+        lines[5] = ",".join(["nan" if c == "t_s" else v
+                             for c, v in zip(lines[0].split(","), first)])
+    else:
+        lines[5] = line
+    path.write_text("\n".join(lines) + "\n")
+    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
+                                   tmp_path / "em.csv", "--out", tmp_path / "r.json"])
+    assert res.exit_code == 2 and message in res.output, res.output
+
+
+@pytest.mark.parametrize("offset, message", [
+    ("nan", "--offset-s must be a finite number"),
+    ("inf", "--offset-s must be a finite number"),
+    ("100", "do not overlap at offset 100 s"),
+])
+def test_an_offset_that_compares_nothing_is_bad_usage(tmp_path, offset, message):
+    write_cam(tmp_path / "cam.csv")
+    write_em(tmp_path / "em.csv", 0.0)
+    out = tmp_path / "r.json"
+    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
+                                   tmp_path / "em.csv", "--out", out, "--offset-s", offset])
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert not out.exists()
+
+
+def test_an_offset_beyond_the_search_is_not_reported_as_found(tmp_path):
+    write_cam(tmp_path / "cam.csv")
+    write_em(tmp_path / "em.csv", offset_s=0.8)
+    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
+                                   tmp_path / "em.csv", "--out", tmp_path / "r.json"])
+    assert res.exit_code == 2 and "edge of the ±0.5 s search" in res.output, res.output
+    assert "--offset-s" in res.output

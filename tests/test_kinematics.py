@@ -59,6 +59,18 @@ def test_onset_needs_the_hold_time():
     assert (on, off) == (50, 90)
 
 
+@pytest.mark.parametrize("fps", [60, 40, 100])
+def test_a_twitch_shorter_than_the_hold_is_no_onset_at_any_rate(fps):
+    """Above the threshold for one frame less than 50 ms spans: no onset; for 50 ms: onset."""
+    t = np.arange(0, 2, 1 / fps)
+    frames_in_hold = int(round(0.05 * fps))  # 3 at 60 fps: samples 0..3 span 50 ms
+    speed = np.zeros_like(t)
+    speed[10:10 + frames_in_hold] = 100  # spans (frames_in_hold - 1) / fps < 50 ms
+    speed[60:60 + frames_in_hold + 1] = 100  # spans exactly 50 ms
+    on, _ = kin.find_onset_offset(t, speed, 0.0, kin.KinematicsParams())
+    assert on == 60
+
+
 def test_smoothness_is_amplitude_invariant_and_penalises_tremor():
     t = np.arange(0, 1, 0.001)
     smooth = np.sin(np.pi * t) ** 2
