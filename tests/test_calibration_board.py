@@ -136,6 +136,15 @@ def test_bad_charuco_description():
         B.BoardSpec(5, 5, 30.0, charuco=True, marker_mm=20.0, dictionary="DICT_9X9_1")
     with pytest.raises(B.BoardError, match="--marker-mm"):
         B.BoardSpec(5, 5, 30.0, charuco=True, marker_mm=None)
+    with pytest.raises(B.BoardError, match="--marker-mm"):
+        B.BoardSpec(5, 5, 30.0, charuco=True, marker_mm=float("nan"))
+
+
+@pytest.mark.parametrize("square_mm", [0.0, -25.0, float("inf"), float("nan")])
+def test_a_square_size_that_is_no_length_is_named(square_mm):
+    """inf reached calibrateCamera and came back as an OpenCV assertion."""
+    with pytest.raises(B.BoardError, match="--square-mm must be a positive number"):
+        B.BoardSpec(9, 6, square_mm)
 
 
 def _far_view(renderer, z_mm, *, blur_sigma=0.0, contrast=1.0):

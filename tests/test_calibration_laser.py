@@ -237,6 +237,20 @@ def test_degenerate_groups_name_the_group():
         L.calibrate(samples, sim.IMAGE_SIZE)
 
 
+
+def test_a_plane_lit_by_one_beam_direction_is_named():
+    """All groups of plane 1 held the tool the same way: the beams are parallel, so its spots
+    cannot be triangulated (this was reported as spots on one line)."""
+    truth = sim.seed_truth(2)
+    samples, _ = sim.generate_samples(truth, 2, 4, np.random.default_rng(2), 0.3)
+    on_plane = samples.plane == 0
+    samples.R_BE[on_plane] = samples.R_BE[np.flatnonzero(on_plane)[0]]
+    samples.uv_px[on_plane] = L.project(truth, samples.R_BE[on_plane],
+                                        samples.p_BE_mm[on_plane], samples.plane[on_plane], 2)[0]
+    with pytest.raises(L.LaserCalibrationError,
+                       match=r"plane 1: its orientation groups point the beam the same way"):
+        L.calibrate(samples, sim.IMAGE_SIZE)
+
 def test_quaternion_and_matrix_must_agree(tmp_path):
     _, samples = _samples(1)
     path = tmp_path / "s.csv"

@@ -66,13 +66,14 @@ class BoardSpec:
     dictionary: str = "DICT_4X4_50"
 
     def __post_init__(self) -> None:
-        if not self.square_mm > 0:
-            raise BoardError("--square-mm must be positive")
+        if not (math.isfinite(self.square_mm) and self.square_mm > 0):
+            raise BoardError(f"--square-mm must be a positive number, not {self.square_mm}")
         if self.charuco:
             if self.cols < 3 or self.rows < 3:
                 raise BoardError("a ChArUco board needs at least 3x3 squares (--pattern counts "
                                  "squares for ChArUco)")
-            if self.marker_mm is None or not 0 < self.marker_mm < self.square_mm:
+            if (self.marker_mm is None or not math.isfinite(self.marker_mm)
+                    or not 0 < self.marker_mm < self.square_mm):
                 raise BoardError("--marker-mm must be given for ChArUco and be smaller than "
                                  "--square-mm")
             aruco_dictionary(self.dictionary)
@@ -273,8 +274,9 @@ def coverage(views: list[View], image_size: tuple[int, int]) -> float:
 def table_pose(det: Detection, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """T_table_cam (x_table = R x_cam + t) from a board lying on the table.
 
-    The table frame is the board's: origin at its first corner (OpenCV's corner order), x along
-    the first row of corners, z up out of the table (towards the camera), y = z × x.
+    The table frame is the board's: origin at OpenCV's board origin (a chessboard's first inner
+    corner, a ChArUco board's outer corner), x along the first row of corners, z up out of the
+    table (towards the camera), y = z × x.
     """
     ok, rvec, tvec = cv2.solvePnP(det.object_points, det.image_points, K, dist,
                                   flags=cv2.SOLVEPNP_ITERATIVE)

@@ -51,6 +51,9 @@ MIN_GROUP_SAMPLES = 6  # a 3×4 projective map has 11 degrees of freedom
 # within it, the DLT barely sees depth: the principal point's uncertainty grows as the ratio
 # shrinks, until one plane with the principal point fixed is the better answer (docs).
 MIN_DEPTH_RATIO = 0.05
+#: Spots on one plane are triangulated from two orientation groups' beams: beams closer than
+#: this (the tool only turned about the beam, or not at all) meet nowhere in particular.
+MIN_BEAM_ANGLE_DEG = 2.0
 
 
 class LaserCalibrationError(ValueError):
@@ -342,6 +345,19 @@ def _fit_group_map(samples: LaserSamples, idx: np.ndarray, plane: int) -> _Group
     return _GroupMap(plane, idx, R, Vt[-1].reshape(3, 4), p_c, p_s, u_c, u_s)
 
 
+def _check_beam_angles(samples: LaserSamples, groups: list[_GroupMap], d_E: np.ndarray) -> None:
+    """Each plane needs two groups whose beams cross it at an angle to each other."""
+    for k, label in enumerate(samples.plane_labels):
+        beams = [g.R @ d_E for g in groups if g.plane == k]
+        widest = max((math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
+                      for i, a in enumerate(beams) for b in beams[i + 1:]), default=0.0)
+        if widest < MIN_BEAM_ANGLE_DEG:
+            raise LaserCalibrationError(
+                f"plane {label}: its orientation groups point the beam the same way (widest "
+                f"angle {widest:.1f}°, need {MIN_BEAM_ANGLE_DEG:g}°), so its spots cannot be "
+                "triangulated; tilt the tool differently for each orientation group")
+
+
 def closed_form(samples: LaserSamples, image_size: tuple[int, int],
                 principal_point: tuple[float, float] | None = None) -> np.ndarray:
     """Initial parameters, exact on noise-free data (distortion zero).
@@ -363,6 +379,7 @@ def closed_form(samples: LaserSamples, image_size: tuple[int, int],
                                     "origin convention o_E[0] = 0 cannot be used")
 
     d_E = _refine_beam(samples, groups, d_E)
+    _check_beam_angles(samples, groups, d_E)
 
     # Laser origin: lines of two orientations that light the same pixel meet. Each equation
     # is weighted by the sine of the angle between the two beams and by how far the pixel
