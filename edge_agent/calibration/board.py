@@ -72,8 +72,7 @@ class BoardSpec:
             if self.cols < 3 or self.rows < 3:
                 raise BoardError("a ChArUco board needs at least 3x3 squares (--pattern counts "
                                  "squares for ChArUco)")
-            if (self.marker_mm is None or not math.isfinite(self.marker_mm)
-                    or not 0 < self.marker_mm < self.square_mm):
+            if self.marker_mm is None or not 0 < self.marker_mm < self.square_mm:
                 raise BoardError("--marker-mm must be given for ChArUco and be smaller than "
                                  "--square-mm")
             aruco_dictionary(self.dictionary)
