@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
+from collections.abc import Iterable
+from pathlib import Path
 from typing import Any, NoReturn
 
 import click
@@ -43,6 +46,47 @@ def fail_usage(message: str) -> NoReturn:
 def fail_runtime(message: str) -> NoReturn:
     raise RuntimeFailure(message)
 
+
+
+def check_output(path: Path, *, inputs: Iterable[Path | None] = (), directory: bool | None = False,
+                 make_parents: bool = False) -> None:
+    """Refuse, before any work, an output that cannot be written or that is one of the
+    command's inputs: an export over its own database or a CSV over the video it came from
+    would destroy what was recorded. `directory`: the output is a folder (None: either);
+    `make_parents`: missing parent folders will be created, so only a file in the way is an
+    error."""
+    for source in inputs:
+        if source is not None and _same_file(path, source):
+            fail_usage(f"{path}: is also an input of this command ({source}); it would be "
+                       "overwritten")
+    if directory is not None and path.exists() and path.is_dir() != directory:
+        fail_usage(f"{path}: is a {'file' if directory else 'directory'}")
+    folder = path.parent
+    if make_parents:
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+    if folder.exists() and not folder.is_dir():
+        fail_usage(f"{path}: {folder} is a file, not a directory")
+    if not folder.is_dir():
+        fail_usage(f"{path}: no such directory {folder}")
+    if not os.access(folder, os.W_OK):
+        fail_usage(f"{path}: directory {folder} is not writable")
+
+
+def check_outputs_differ(*paths: Path | None) -> None:
+    """Two outputs of one command must not be one file: the second would replace the first."""
+    given = [p for p in paths if p is not None]
+    for i, a in enumerate(given):
+        for b in given[i + 1:]:
+            if _same_file(a, b):
+                fail_usage(f"{a} and {b} are the same file; give each output its own")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): only the resolved paths can tell
+        return False
 
 _host: PluginHost | None = None
 

@@ -13,7 +13,7 @@ from typing import Any
 import click
 
 from .calibration import laser as laser_mod
-from .cli import cli, emit_json, fail_runtime, fail_usage, get_host
+from .cli import check_output, cli, emit_json, fail_runtime, fail_usage, get_host
 
 
 @cli.group()
@@ -46,9 +46,9 @@ def parse_floats(text: str, option: str, n: int | None = None) -> list[float]:
 
 def write_json(path: Path, doc: Any) -> None:
     """Write through a temporary file so a crash never leaves half a calibration behind."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
         os.replace(tmp, path)
     except OSError as exc:
@@ -86,6 +86,7 @@ def laser(samples_csv: Path, image_size: str, out: Path, principal_point: str | 
     """Laser-pointer hand-eye-workspace and camera calibration from a samples CSV."""
     size = parse_size(image_size, "--image-size")
     pp = tuple(parse_floats(principal_point, "--principal-point", 2)) if principal_point else None
+    check_output(out, inputs=[samples_csv, db], make_parents=True)
     try:
         samples = laser_mod.read_samples_csv(samples_csv, size)
         result = laser_mod.calibrate(samples, size, principal_point=pp, distortion=distortion)
@@ -208,6 +209,8 @@ def chessboard(images_glob: str | None, pattern: str, square_mm: float, out: Pat
         fail_usage(str(exc))
     if (images_glob is None) == (source_name is None and config_path is None):
         fail_usage("give either --images GLOB or --source NAME / --config FILE")
+    check_output(out, inputs=[table_image, config_path, db, *_image_files(images_glob)],
+                 make_parents=True)
     detector = board_mod.Detector(spec)
     if images_glob is not None:
         views, rejected, size = _views_from_images(images_glob, spec, detector, max_blur_px)
@@ -244,15 +247,21 @@ def chessboard(images_glob: str | None, pattern: str, square_mm: float, out: Pat
         click.echo(f"warning: {w}", err=True)
 
 
-def _views_from_images(images_glob: str, spec, detector, max_blur_px: float):
+def _image_files(images_glob: str | None) -> list[Path]:
     import glob
 
+    if images_glob is None:
+        return []
+    files = sorted(glob.glob(os.path.expanduser(images_glob), recursive=True))
+    return [Path(f) for f in files if os.path.isfile(f)]
+
+
+def _views_from_images(images_glob: str, spec, detector, max_blur_px: float):
     import cv2
 
     from .calibration import board as board_mod
 
-    files = sorted(glob.glob(os.path.expanduser(images_glob), recursive=True))
-    files = [f for f in files if os.path.isfile(f)]
+    files = [str(f) for f in _image_files(images_glob)]
     if not files:
         fail_usage(f"--images {images_glob!r}: no files match")
     views, rejected, size = [], [], None
@@ -447,6 +456,7 @@ def laser_collect(config_path: Path, out: Path, orientations: int, planes: int,
     from .calibration import collect as collect_mod
     from .types import DeviceLost, PluginContext, PluginError, SourceEnded
 
+    check_output(out, inputs=[config_path], make_parents=True)
     host = get_host()
     raw, where = _read_toml(config_path)
     src_provider, src_options = _plugin_table(host, "source", raw.get("source"), "source", where)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .cli import cli, emit_json, fail_usage
+from .cli import check_output, cli, emit_json, fail_runtime, fail_usage
 from .compare import CompareInputError, compare, read_camera_csv, read_em_csv
 from .kinematics import KinematicsParams
 
@@ -20,11 +20,15 @@ from .kinematics import KinematicsParams
 @click.option("--json", "as_json", is_flag=True, help="Also print the result.")
 def compare_cmd(camera: Path, em: Path, out: Path, offset_s: float | None, as_json: bool) -> None:
     """Camera kinematics against the EM reference: RMSE, MAE, r, bias, limits of agreement."""
+    check_output(out, inputs=[camera, em])
     try:
         result = compare(read_camera_csv(camera), read_em_csv(em, KinematicsParams()), offset_s)
     except CompareInputError as exc:
         fail_usage(str(exc))
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    try:
+        out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        fail_runtime(f"{out}: cannot write: {exc.strerror or exc}")
     if as_json:
         emit_json(result)
     else:

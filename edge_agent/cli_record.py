@@ -15,7 +15,8 @@ import numpy as np
 
 from . import config as config_mod
 from . import kinematics as kin
-from .cli import apply_config_log_level, cli, emit_json, fail_runtime, fail_usage, get_host
+from .cli import (apply_config_log_level, check_output, check_outputs_differ, cli, emit_json,
+                  fail_runtime, fail_usage, get_host)
 from .config import Config, ConfigError
 from .export import session_export
 from .plugins import PluginHost, PluginUnavailable
@@ -115,6 +116,7 @@ def demo(workdir: Path, trials: int, detector: str, as_json: bool) -> None:
     """One full synthetic session on the embedded default and a short summary."""
     from .demo import run_demo
 
+    check_output(workdir, directory=True, make_parents=True)
     try:
         report = run_demo(workdir, get_host(), trials=trials, detector=detector)
     except ConfigError as exc:
@@ -153,21 +155,28 @@ def process(video: Path, detector: str, estimator: str, calibration: Path | None
     """Offline processing of a video into the trajectory CSV."""
     if not video.exists():
         fail_usage(f"{video}: no such file")
-    for path in filter(None, (out, keypoints_out)):
-        _check_writable(path)
+    # the recorded video, its timestamps (DESIGN §8) and the calibration must survive
+    inputs = [video, video.with_suffix(".timestamps.csv"),
+              video.with_name(video.name + ".timestamps.csv"), calibration]
+    for path in (out, keypoints_out):
+        if path is not None:
+            check_output(path, inputs=inputs)
+    check_outputs_differ(out, keypoints_out)
     host = get_host()
     raw: dict[str, Any] = {
         "source": {"plugin": "file", "path": str(video.resolve())},
         "detector": {"plugin": detector},
         "estimator": {"plugin": estimator},
     }
+    est = host.providers["estimator"].get(estimator)
     if calibration is not None:
         if not calibration.exists():
             fail_usage(f"{calibration}: no such calibration file")
-        est = host.providers["estimator"].get(estimator)
         if est is not None and "calibration" not in est.options:
             fail_usage(f"estimator {estimator!r} takes no calibration")
         raw["estimator"]["calibration"] = str(calibration.resolve())
+    elif est is not None and "calibration" in est.options and est.options["calibration"].required:
+        fail_usage(f"estimator {estimator!r} needs --calibration CAL.json (a camera calibration)")
     try:
         cfg = config_mod.parse(raw, host, base_dir=Path.cwd())
         ctx = PluginContext(config_dir=Path.cwd(), data_dir=out.parent)
@@ -212,18 +221,6 @@ def process(video: Path, detector: str, estimator: str, calibration: Path | None
     except OSError as exc:
         fail_runtime(f"{exc.filename or out}: cannot write: {exc.strerror or exc}")
     click.echo(f"{len(rows)} frames -> {out}", err=True)
-
-
-def _check_writable(path: Path) -> None:
-    """Before the video is processed, which may take minutes: a mistyped output folder
-    should not cost them."""
-    folder = path.parent
-    if not folder.is_dir():
-        fail_usage(f"{path}: no such directory {folder}")
-    if path.is_dir():
-        fail_usage(f"{path}: is a directory")
-    if not os.access(folder, os.W_OK):
-        fail_usage(f"{path}: directory {folder} is not writable")
 
 
 def write_trajectory(out: Path, rows: list, params: kin.KinematicsParams) -> None:
@@ -283,6 +280,8 @@ def export(db: Path, session_id: int, fmt: str, out: Path) -> None:
     host = get_host()
     if fmt not in host.providers["exporter"]:
         fail_usage(f"unknown export format {fmt!r} (available: {', '.join(host.names('exporter'))})")
+    # a format may write one file or a folder of them; neither may land on the database
+    check_output(out, inputs=[db, db.with_name(db.name + "-wal")], directory=None)
     with _reading(db) as store:
         doc = session_export(store, session_id)
     exporter = host.get("exporter", fmt).create({}, PluginContext(config_dir=Path.cwd(),

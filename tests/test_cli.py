@@ -230,3 +230,30 @@ def test_a_plugin_refusing_its_config_at_start_up_is_exit_2(module_host, tmp_pat
     with pytest.raises(click.ClickException) as err:
         run_recorder(cfg, module_host)
     assert err.value.exit_code == 2 and "nope.json: no such file" in err.value.message
+
+
+def test_export_over_its_own_database_is_refused(recorded_db, tmp_path):
+    """It overwrote the database with the JSON, with exit 0: every session was gone."""
+    before = recorded_db.read_bytes()
+    res = CliRunner().invoke(cli, ["export", "--db", str(recorded_db), "--session", "1",
+                                   "--out", str(recorded_db)])
+    assert res.exit_code == 2 and "would be overwritten" in res.output, res.output
+    assert recorded_db.read_bytes() == before
+
+
+@pytest.mark.parametrize("out, message", [
+    ("missing/s.json", "no such directory"),
+    ("afile/s.json", "is a file, not a directory"),
+])
+def test_export_to_a_folder_that_cannot_hold_it_is_bad_usage(recorded_db, tmp_path, out,
+                                                              message):
+    (tmp_path / "afile").write_text("x")
+    res = CliRunner().invoke(cli, ["export", "--db", str(recorded_db), "--session", "1",
+                                   "--out", str(tmp_path / out)])
+    assert res.exit_code == 2 and message in res.output, res.output
+
+
+def test_demo_workdir_that_is_a_file_is_bad_usage(tmp_path):
+    (tmp_path / "w").write_text("x")
+    res = CliRunner().invoke(cli, ["demo", "--workdir", str(tmp_path / "w")])
+    assert res.exit_code == 2 and "is a file" in res.output, res.output

@@ -159,6 +159,29 @@ def test_laser_bad_input_names_the_line(samples_csv, tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+
+def test_calibration_outputs_must_not_replace_an_input_or_sit_under_a_file(board_dir,
+                                                                          samples_csv,
+                                                                          tmp_path):
+    """A file in the output's path was an OSError traceback; an output over an input wiped
+    it."""
+    before = samples_csv.read_bytes()
+    line = _fail_line(run("calibrate", "laser", samples_csv, "--image-size", "640x480",
+                          "--out", samples_csv))
+    assert "would be overwritten" in line and samples_csv.read_bytes() == before
+    image = board_dir / "view_00.png"
+    pixels = image.read_bytes()
+    line = _fail_line(run("calibrate", "chessboard", "--images", board_dir / "view_0*.png",
+                          "--pattern", "9x6", "--square-mm", 25, "--out", image))
+    assert "would be overwritten" in line and image.read_bytes() == pixels
+    (tmp_path / "afile").write_text("x")
+    line = _fail_line(run("calibrate", "laser", samples_csv, "--image-size", "640x480",
+                          "--out", tmp_path / "afile" / "r.json"))
+    assert "is a file, not a directory" in line
+    res = run("calibrate", "laser", samples_csv, "--image-size", "640x480",
+              "--out", tmp_path / "new" / "folder" / "r.json")
+    assert res.exit_code == 0 and (tmp_path / "new" / "folder" / "r.json").is_file()
+
 def test_laser_simulate_prints_the_table(tmp_path):
     res = run("calibrate", "laser-simulate", "--trials", 2, "--noise", "0,1", "--json")
     assert res.exit_code == 0, res.output

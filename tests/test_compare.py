@@ -118,3 +118,18 @@ def test_an_offset_beyond_the_search_is_not_reported_as_found(tmp_path):
                                    tmp_path / "em.csv", "--out", tmp_path / "r.json"])
     assert res.exit_code == 2 and "edge of the ±0.5 s search" in res.output, res.output
     assert "--offset-s" in res.output
+
+
+@pytest.mark.parametrize("out, message", [
+    ("em.csv", "would be overwritten"),
+    ("missing/r.json", "no such directory"),
+    (".", "is a directory"),
+])
+def test_an_output_that_cannot_be_written_or_is_an_input_is_refused(tmp_path, out, message):
+    write_cam(tmp_path / "cam.csv")
+    write_em(tmp_path / "em.csv", 0.0)
+    em_before = (tmp_path / "em.csv").read_bytes()
+    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
+                                   tmp_path / "em.csv", "--out", tmp_path / out])
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert (tmp_path / "em.csv").read_bytes() == em_before

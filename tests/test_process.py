@@ -93,3 +93,30 @@ def test_an_output_in_a_missing_folder_is_exit_2_before_processing(marker_video,
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert res.stderr.strip() == f"edge-agent: error: {outs[flag]}: no such directory {outs[flag].parent}"
     assert not any(p.exists() for p in outs.values())  # nothing half written
+
+
+@pytest.mark.parametrize("outputs", [
+    ("--out", "trial.avi"),
+    ("--out", "trial.timestamps.csv"),
+    ("--out", "cam.json"),
+    ("--out", "traj2.csv", "--keypoints-out", "trial.avi"),
+    ("--out", "same.csv", "--keypoints-out", "same.csv"),
+])
+def test_an_output_over_an_input_or_another_output_is_refused(marker_video, outputs):
+    """`--out trial.avi` replaced the recorded video with the CSV, with exit 0."""
+    tmp, _, _ = marker_video
+    before = {p.name: p.read_bytes() for p in tmp.iterdir() if p.is_file()}
+    args = [a if a.startswith("--") else tmp / a for a in outputs]
+    res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator",
+                      "marker-depth", "--calibration", tmp / "cam.json", *args)
+    assert res.returncode == 2
+    assert "would be overwritten" in res.stderr or "are the same file" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in tmp.iterdir() if p.is_file()} == before
+
+
+def test_an_estimator_needing_a_calibration_says_which_option(marker_video, tmp_path):
+    tmp, _, _ = marker_video
+    res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator",
+                      "marker-depth", "--out", tmp_path / "t.csv")
+    assert res.returncode == 2 and "needs --calibration" in res.stderr, res.stderr
