@@ -9,6 +9,7 @@ usually only roughly aligned when the EM data was exported by other software.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from . import kinematics as kin
+from .textfile import NotUtf8, read_text
 
 
 class CompareInputError(Exception):
@@ -139,14 +141,16 @@ def compare(cam: Series, em: Series, offset_s: float | None = None) -> dict:
 
 def _rows(path: Path, needed: tuple[str, ...]) -> list[tuple[int, dict[str, str]]]:
     try:
-        with open(path, newline="", encoding="utf-8") as f:
-            reader = csv.DictReader(f)
-            missing = [c for c in needed if c not in (reader.fieldnames or [])]
-            if missing:
-                raise CompareInputError(f"{path}: line 1: missing column(s) {', '.join(missing)}")
-            rows = [(i + 2, r) for i, r in enumerate(reader)]
+        text = read_text(path)
     except OSError as exc:
         raise CompareInputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except NotUtf8 as exc:
+        raise CompareInputError(str(exc)) from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    missing = [c for c in needed if c not in (reader.fieldnames or [])]
+    if missing:
+        raise CompareInputError(f"{path}: line 1: missing column(s) {', '.join(missing)}")
+    rows = [(i + 2, r) for i, r in enumerate(reader)]
     if len(rows) < 10:
         raise CompareInputError(f"{path}: only {len(rows)} data rows; need at least 10")
     return rows

@@ -14,6 +14,7 @@ from typing import Any
 
 from .kinematics import KinematicsParams
 from .plugins import KINDS, Option, PluginHost
+from .textfile import NotUtf8, read_text
 
 
 class ConfigError(Exception):
@@ -95,9 +96,11 @@ def load(path: Path, host: PluginHost) -> Config:
 
 def read_toml(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_text(path)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    except NotUtf8 as exc:
+        raise ConfigError(str(exc)) from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -51,7 +51,8 @@ def read_timestamps(path: Path) -> dict[int, int]:
     """`frame,t_ns` rows → {frame: t_ns}; a malformed file is a PluginError naming the line."""
     out: dict[int, int] = {}
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
+        # a spreadsheet's byte-order mark is no part of the header
+        with path.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
             header = next(reader, None)
             if header is None or [h.strip() for h in header[:2]] != ["frame", "t_ns"]:
@@ -66,6 +67,9 @@ def read_timestamps(path: Path) -> dict[int, int]:
                                       f"'frame,t_ns', got {','.join(row)!r}") from None
     except OSError as exc:
         raise PluginError(f"file: cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise PluginError(f"file: {path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02X}); "
+                          "save it as UTF-8") from None
     return out
 
 

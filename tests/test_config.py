@@ -86,6 +86,17 @@ def test_invalid_toml_and_missing_file(tmp_path, host):
         config_mod.load(tmp_path / "missing.toml", host)
 
 
+def test_a_config_that_is_not_utf8_names_the_line(tmp_path, host):
+    """It was a UnicodeDecodeError traceback with exit 1, which the unit restarts forever."""
+    path = tmp_path / "agent.toml"
+    path.write_bytes(BASE.encode() + b'[session]\nsubject = "Jos\xe9"\n')
+    line = BASE.count("\n") + 2
+    with pytest.raises(ConfigError, match=rf"agent.toml line {line}: not UTF-8 text \(byte 0xE9\)"):
+        config_mod.load(path, host)
+    path.write_bytes(b"\xef\xbb\xbf" + BASE.encode())  # a byte-order mark is fine
+    assert config_mod.load(path, host).store_path.name
+
+
 def test_tracker_table_instead_of_array(tmp_path, host):
     with pytest.raises(ConfigError, match=r"write \[\[tracker\]\]"):
         config_mod.load(write(tmp_path, BASE + '[tracker]\nplugin = "scripted-em"\n'), host)

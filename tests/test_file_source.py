@@ -101,6 +101,11 @@ def test_malformed_timestamps_csv_names_the_line(provider, tmp_path, video):
     (tmp_path / "trial.timestamps.csv").write_text("t,frame\n0,100\n")
     with pytest.raises(PluginError, match="header"):
         provider.create({"path": "trial.avi"}, ctx)
+    (tmp_path / "trial.timestamps.csv").write_bytes(b"frame,t_ns\n0,100\n1,\xff\n")
+    with pytest.raises(PluginError, match=r"trial.timestamps.csv: not UTF-8 text \(byte 0xFF\)"):
+        provider.create({"path": "trial.avi"}, ctx)
+    (tmp_path / "trial.timestamps.csv").write_bytes(b"\xef\xbb\xbfframe,t_ns\n0,100\n")
+    provider.create({"path": "trial.avi"}, ctx)  # a spreadsheet's byte-order mark is fine
 
 
 def test_realtime_replay_paces_frames_on_the_host_clock(tmp_path):

@@ -32,6 +32,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from ..textfile import NotUtf8, decode
+
 # Layout of the full parameter vector.
 I_FU, I_FV, I_AC, I_U0, I_V0 = 0, 1, 2, 3, 4
 I_DIST = slice(5, 9)  # k1, k2, p1, p2
@@ -980,12 +982,9 @@ def read_samples_csv(path: Any, image_size: tuple[int, int] | None = None) -> La
     except OSError as exc:
         raise SamplesFileError(f"{path}: cannot read: {exc.strerror or exc}") from None
     try:
-        text = data.decode("utf-8-sig")  # spreadsheets put a byte-order mark before the header
-    except UnicodeDecodeError as exc:
-        undecoded = exc.object  # the bytes after the byte-order mark, if there was one
-        line = undecoded.count(b"\n", 0, exc.start) + 1
-        raise SamplesFileError(f"{path} line {line}: not UTF-8 text (byte "
-                               f"0x{undecoded[exc.start]:02X}); save the file as UTF-8") from None
+        text = decode(data, path)
+    except NotUtf8 as exc:
+        raise SamplesFileError(str(exc)) from None
     records = _csv_records(path, text)
     first = next(records, None)
     if first is None:
