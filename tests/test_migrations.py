@@ -124,6 +124,29 @@ def test_a_failing_call_undoes_its_own_writes_and_the_batch_keeps_the_rest(tmp_p
                                 [session.id]).fetchall()
         assert [r[0] for r in rows] == [1, 2]
 
+
+def test_a_full_database_inside_a_call_is_reported_as_full(tmp_path):
+    """SQLite rolls the whole batch back on SQLITE_FULL; undoing the call's savepoint then
+    failed, and the error said 'no such savepoint' instead of the full disk."""
+    from edge_agent.store import StoreError, Writer
+    from edge_agent.store import store as st
+
+    writer = Writer(tmp_path / "capped.db", flush_interval_s=2.0)
+    session = writer.run(lambda db: st.create_session(db, subject="A", config={}, plugins=[],
+                                                      workdir=tmp_path))
+    pages = writer.run(lambda db: db.execute("pragma page_count").fetchone()[0])
+    writer.run(lambda db: db.execute(f"pragma max_page_count = {pages}"))
+    writer.insert("events", {"session_id": session.id, "kind": "go", "t_ns": 1})
+    big = writer.call(lambda db: st.create_session(db, subject="B", config={"x": "y" * 20000},
+                                                   plugins=[], workdir=tmp_path))
+    with pytest.raises(StoreError, match=r"write failed \(database or disk is full\)"):
+        writer.flush()
+    with pytest.raises(StoreError, match="disk is full"):
+        big.result(timeout=5)
+    writer.close()
+    with Store(tmp_path / "capped.db") as store:
+        assert [s["subject"] for s in store.sessions()] == ["A"]
+
 def test_two_openers_at_once_apply_a_pending_migration_once(tmp_path, monkeypatch):
     """The second opener read the applied list before the first took the write lock; it must
     look again under the lock, not add the column a second time."""

@@ -230,7 +230,8 @@ class Writer:
 
     def call(self, fn: Callable[[sqlite_utils.Database], Any]) -> Future:
         """Run `fn(db)` in the writer's thread, inside the current batch's transaction; if it
-        raises, its own writes are undone and the rest of the batch is kept."""
+        raises, its own writes are undone and the rest of the batch is kept (unless the store
+        itself failed, a full disk: then the batch fails as a whole and says why)."""
         fut: Future = Future()
         self._q.put(("call", fn, fut))
         return fut
@@ -332,6 +333,12 @@ class Writer:
         try:
             result = fn(self._db)
         except Exception as exc:  # noqa: BLE001 - the caller sees it
+            if not self._db.conn.in_transaction:
+                # SQLite rolled the whole batch back itself (a full disk does): the write
+                # failed, and `_commit` must say so with this cause, not a missing savepoint
+                if isinstance(exc, sqlite3.Error):
+                    raise
+                raise sqlite3.OperationalError(f"the batch was rolled back: {exc}") from exc
             self._db.execute("rollback to call")
             result = exc
         self._db.execute("release call")
