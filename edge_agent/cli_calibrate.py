@@ -55,6 +55,21 @@ def write_json(path: Path, doc: Any) -> None:
         fail_runtime(f"{path}: cannot write: {exc.strerror or exc}")
 
 
+def check_store(db: Path | None) -> None:
+    """Before the calibration runs: a --db naming another application's file is bad input,
+    and saying so after minutes of work would be late."""
+    from .store import BadDatabase, StoreError, refuse_foreign
+
+    if db is None:
+        return
+    try:
+        refuse_foreign(db, create=True)
+    except BadDatabase as exc:
+        fail_usage(str(exc))
+    except StoreError as exc:
+        fail_runtime(str(exc))
+
+
 def store_calibration(db: Path, kind: str, data: dict[str, Any], name: str) -> int:
     from .store import Store, StoreError
 
@@ -87,6 +102,7 @@ def laser(samples_csv: Path, image_size: str, out: Path, principal_point: str | 
     size = parse_size(image_size, "--image-size")
     pp = tuple(parse_floats(principal_point, "--principal-point", 2)) if principal_point else None
     check_output(out, inputs=[samples_csv, db], make_parents=True)
+    check_store(db)
     try:
         samples = laser_mod.read_samples_csv(samples_csv, size)
         result = laser_mod.calibrate(samples, size, principal_point=pp, distortion=distortion)
@@ -211,6 +227,7 @@ def chessboard(images_glob: str | None, pattern: str, square_mm: float, out: Pat
         fail_usage("give either --images GLOB or --source NAME / --config FILE")
     check_output(out, inputs=[table_image, config_path, db, *_image_files(images_glob)],
                  make_parents=True)
+    check_store(db)
     detector = board_mod.Detector(spec)
     if images_glob is not None:
         views, rejected, size = _views_from_images(images_glob, spec, detector, max_blur_px)

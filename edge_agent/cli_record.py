@@ -21,7 +21,7 @@ from .config import Config, ConfigError
 from .export import session_export
 from .plugins import PluginHost, PluginUnavailable
 from .recorder import Recorder, RecorderError, TrialResult
-from .store import Store, StoreError, refuse_foreign
+from .store import BadDatabase, Store, StoreError, refuse_foreign
 from .systemd import Notifier
 from .types import CLINICAL_POINTS, PluginContext, PluginError, SourceEnded, canonical_name
 
@@ -77,8 +77,10 @@ def record(config_path: Path) -> None:
     cfg = _load_config(config_path)
     try:  # a store path naming another application's (or a corrupt) file is bad config
         refuse_foreign(cfg.store_path, create=True)
-    except StoreError as exc:
+    except BadDatabase as exc:
         fail_usage(str(exc))
+    except StoreError as exc:  # a disk that is full or failing: the service tries again
+        fail_runtime(str(exc))
     systemd = Notifier()
     try:
         results = run_recorder(cfg, get_host(), on_ready=systemd.ready, on_tick=systemd.heartbeat)
@@ -247,13 +249,16 @@ def write_trajectory(out: Path, rows: list, params: kin.KinematicsParams) -> Non
 
 @contextmanager
 def _reading(db: Path) -> Iterator[Store]:
-    """The store of a read-only command. A store error is bad input (exit 2) whether it
-    shows at the open (not a database, not ours) or in a query (a corrupt page)."""
+    """The store of a read-only command. A database that is not ours or corrupt is bad input
+    (exit 2) whether it shows at the open or in a query (a corrupt page); a disk that is
+    full, read-only or failing is a runtime failure (exit 1)."""
     try:
         with Store(db, create=False) as store:
             yield store
-    except StoreError as exc:
+    except BadDatabase as exc:
         fail_usage(str(exc))
+    except StoreError as exc:
+        fail_runtime(str(exc))
 
 
 @cli.command()

@@ -179,7 +179,8 @@ def test_a_corrupt_page_is_exit_2_with_one_line(recorded_db, tmp_path, command):
     res = CliRunner().invoke(cli, [command[0], "--db", str(bad), *command[1:]])
     assert res.exit_code == 2, res.output
     lines = [l for l in res.output.splitlines() if l.strip()]
-    assert lines == [f"edge-agent: error: {bad}: cannot read database: database disk image is malformed"]
+    assert lines == [f"edge-agent: error: {bad}: the database is corrupt: database disk image is "
+                     "malformed"]
 
 
 def test_recording_into_another_applications_database_is_bad_config(foreign_db):
@@ -257,3 +258,34 @@ def test_demo_workdir_that_is_a_file_is_bad_usage(tmp_path):
     (tmp_path / "w").write_text("x")
     res = CliRunner().invoke(cli, ["demo", "--workdir", str(tmp_path / "w")])
     assert res.exit_code == 2 and "is a file" in res.output, res.output
+
+
+def _disk_error(*args, **kwargs):
+    exc = sqlite3.OperationalError("disk I/O error")
+    exc.sqlite_errorcode = sqlite3.SQLITE_IOERR_WRITE
+    raise exc
+
+
+def test_a_failing_disk_is_a_runtime_failure_not_a_bad_database(recorded_db, monkeypatch,
+                                                                foreign_db):
+    """A full or failing disk said 'not an edge-agent database or corrupt' with exit 2, and
+    the unit does not restart on 2: the box stopped recording for good."""
+    from edge_agent.store import store as store_mod
+
+    monkeypatch.setattr(store_mod, "migrate", _disk_error)
+    res = CliRunner().invoke(cli, ["sessions", "--db", str(recorded_db)])
+    assert res.exit_code == 1, res.output
+    assert res.output.strip() == (f"edge-agent: error: {recorded_db}: cannot update the "
+                                  "database: disk I/O error")
+    (recorded_db.parent / "cam.json").write_text(json.dumps({
+        "image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
+        "dist": [0, 0, 0, 0, 0]}))
+    cfg = recorded_db.parent / "disk.toml"
+    cfg.write_text(f'[store]\npath = "{recorded_db.name}"\n'
+                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n')
+    monkeypatch.setattr(store_mod.sqlite3, "connect", _disk_error)
+    res = CliRunner().invoke(cli, ["record", "--config", str(cfg)])
+    assert res.exit_code == 1 and "cannot read the database: disk I/O error" in res.output
+    monkeypatch.undo()
+    res = CliRunner().invoke(cli, ["sessions", "--db", str(foreign_db)])
+    assert res.exit_code == 2 and "not an edge-agent database" in res.output

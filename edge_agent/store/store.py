@@ -31,7 +31,24 @@ TRIAL_STATUSES = ("recording", "complete", "aborted", "incomplete")
 
 
 class StoreError(Exception):
-    """The database cannot be opened or written; the message says why and what is safe."""
+    """The database cannot be opened or written (a full disk, read-only media, an I/O error):
+    a runtime failure. The message says why and what is safe."""
+
+
+class BadDatabase(StoreError):
+    """The file is no edge-agent database, or a corrupt one, or lacks what was asked for:
+    bad input, which retrying cannot mend."""
+
+
+def database_error(path: Path, exc: sqlite3.DatabaseError, doing: str) -> StoreError:
+    """SQLite's error as the store's: only a file SQLite calls no database or corrupt is bad
+    input; a disk that is full, read-only or failing is a runtime failure, and says so."""
+    code = getattr(exc, "sqlite_errorcode", 0) & 0xFF
+    if code == sqlite3.SQLITE_NOTADB:
+        return BadDatabase(f"{path}: not an edge-agent database or corrupt: {exc}")
+    if code == sqlite3.SQLITE_CORRUPT:
+        return BadDatabase(f"{path}: the database is corrupt: {exc}")
+    return StoreError(f"{path}: cannot {doing} the database: {exc}")
 
 
 def connect(path: Path) -> sqlite_utils.Database:
@@ -76,7 +93,7 @@ def open_database(path: Path, *, create: bool) -> sqlite_utils.Database:
         migrate(db)
     except sqlite3.DatabaseError as exc:
         db.conn.close()
-        raise StoreError(f"{path}: not an edge-agent database or corrupt: {exc}") from None
+        raise database_error(path, exc, "update") from None
     return db
 
 
@@ -87,7 +104,7 @@ def refuse_foreign(path: Path, *, create: bool) -> None:
     if not path.exists():
         if create:
             return
-        raise StoreError(f"{path}: no such database")
+        raise BadDatabase(f"{path}: no such database")
     try:
         conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
         try:
@@ -96,10 +113,10 @@ def refuse_foreign(path: Path, *, create: bool) -> None:
         finally:
             conn.close()
     except sqlite3.DatabaseError as exc:
-        raise StoreError(f"{path}: not an edge-agent database or corrupt: {exc}") from None
+        raise database_error(path, exc, "read") from None
     if MIGRATIONS_TABLE not in tables and (tables or not create):
-        raise StoreError(f"{path}: not an edge-agent database (no {MIGRATIONS_TABLE} table); "
-                         "left unchanged")
+        raise BadDatabase(f"{path}: not an edge-agent database (no {MIGRATIONS_TABLE} table); "
+                          "left unchanged")
 
 
 def utc_now_iso() -> str:
@@ -152,7 +169,7 @@ class Store:
         try:
             return list(self.db.query(sql, params))
         except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path}: cannot read database: {exc}") from None
+            raise database_error(self.path, exc, "read") from None
 
     def sessions(self) -> list[dict[str, Any]]:
         return self._rows(
@@ -162,7 +179,7 @@ class Store:
     def session(self, session_id: int) -> dict[str, Any]:
         rows = self._rows("select * from sessions where id = ?", [session_id])
         if not rows:
-            raise StoreError(f"{self.path}: no session {session_id}")
+            raise BadDatabase(f"{self.path}: no session {session_id}")
         return rows[0]
 
     def session_plugins(self, session_id: int) -> list[dict[str, Any]]:
