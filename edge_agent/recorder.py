@@ -145,6 +145,7 @@ class Recorder:
         self._frames: collections.deque[BufferedFrame] = collections.deque()
         self._samples: collections.deque[TrackerSample] = collections.deque()
         self._late_samples = 0
+        self._failure: str | None = None  # why the recording stopped, when it failed
         self._last_finished: TrialRecord | None = None
         self._next_go: Event | None = None
         self._stop_t_ns = 0
@@ -204,6 +205,9 @@ class Recorder:
             self.host.call_each("session_started", session=self.session, config=cfg.snapshot())
             self._on_ready()
             self._loop()
+        except Exception as exc:
+            self._failure = str(exc)
+            raise
         finally:
             self._shutdown()
         return self.results
@@ -568,7 +572,7 @@ class Recorder:
             trial.n_undetected += 1
         try:
             if buffered.keypoints is None:
-                buffered.keypoints = self.detector.detect(frame)
+                buffered.keypoints = self._plugin_call("detector", self.detector.detect, frame)
             kps = buffered.keypoints
             row.update(hand=kps.hand, hand_score=kps.hand_score)
         finally:  # a frame whose detection failed is still recorded
@@ -578,7 +582,7 @@ class Recorder:
              "u_px": k.u_px, "v_px": k.v_px, "confidence": k.confidence, "radius_px": k.radius_px}
             for k in kps.points.values()])
         if buffered.points is None:
-            buffered.points = self.estimator.estimate(kps, frame)
+            buffered.points = self._plugin_call("estimator", self.estimator.estimate, kps, frame)
         pts = buffered.points
         self.writer.insert_many("points3d", [
             {"trial_id": tid, "frame_index": index, "name": canonical_name(p.name),
@@ -589,6 +593,18 @@ class Recorder:
         for name in CLINICAL_POINTS:
             p = by_name.get(name)
             trial.points[name].append([p.x_mm, p.y_mm, p.z_mm] if p else [np.nan] * 3)
+
+    def _plugin_call(self, kind: str, call: Callable[..., Any], *args: Any) -> Any:
+        """A detector or estimator raising anything is that plugin failing: the recording
+        ends with one line naming the plugin and the error (and the trial says it), not a
+        traceback."""
+        try:
+            return call(*args)
+        except PluginError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any error of a third-party plugin
+            name = getattr(self.config, kind).plugin
+            raise PluginError(f"{kind} {name!r} failed: {type(exc).__name__}: {exc}") from exc
 
     def _finish(self, status: str, end_t_ns: int, reason: str | None) -> None:
         trial = self.trial
@@ -633,7 +649,9 @@ class Recorder:
     def _shutdown(self) -> None:
         self.stop_requested.set()
         if self.trial is not None:
-            self._finish("aborted", time.monotonic_ns(), "recorder failed")
+            self._finish("aborted", time.monotonic_ns(),
+                         f"recorder failed: {self._failure}" if self._failure else
+                         "recorder failed")
         if self._next_go is not None:
             _drop_go(self._next_go, "the recording stopped first")
         if self._capture_thread is not None:

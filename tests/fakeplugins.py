@@ -106,18 +106,24 @@ class ScriptedSource:
 
 
 class TruthDetector:
-    """Reports the scripted points (and the right hand); fails from frame `fail_after` + 1 on;
-    takes `delay_s` per frame (a detector slower than the camera)."""
+    """Reports the scripted points (and the right hand); fails from frame `fail_after` + 1 on,
+    with a PluginError or, as a careless third-party plugin would, a ValueError; takes
+    `delay_s` per frame (a detector slower than the camera); `float32` hands over numpy
+    scalars, as an ONNX model's outputs are."""
 
-    def __init__(self, fail_after=0, delay_s=0.0):
+    def __init__(self, fail_after=0, delay_s=0.0, fail_with="plugin", float32=False):
         self.fail_after, self.delay_s, self.n = fail_after, delay_s, 0
+        self.fail_with, self.number = fail_with, np.float32 if float32 else float
 
     def detect(self, frame):
         self.n += 1
         time.sleep(self.delay_s)
         if self.fail_after and self.n > self.fail_after:
+            if self.fail_with == "value":
+                raise ValueError("operands could not be broadcast")
             raise PluginError("truth: scripted detector failure")
-        pts = {n: Keypoint2D(n, float(p[0]), float(p[1])) for n, p in frame.truth["points_mm"].items()}
+        pts = {n: Keypoint2D(n, self.number(p[0]), self.number(p[1]), self.number(1.0))
+               for n, p in frame.truth["points_mm"].items()}
         return Keypoints2D(frame.t_ns, frame.seq, pts, hand="right", hand_score=1.0)
 
 
@@ -185,10 +191,13 @@ def register_sources(register):
 
 @hookimpl
 def register_detectors(register):
-    register("truth", lambda o, c: TruthDetector(o["fail_after_frames"], o["delay_s"]),
+    register("truth", lambda o, c: TruthDetector(o["fail_after_frames"], o["delay_s"],
+                                                 o["fail_with"], o["float32"]),
              provides={"markers", "landmarks21"},
              options={"mode": Option(str, "exact", choices=("exact", "rough")),
-                      "fail_after_frames": Option(int, 0), "delay_s": Option(float, 0.0)})
+                      "fail_after_frames": Option(int, 0), "delay_s": Option(float, 0.0),
+                      "fail_with": Option(str, "plugin", choices=("plugin", "value")),
+                      "float32": Option(bool, False)})
 
 
 @hookimpl

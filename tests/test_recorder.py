@@ -144,6 +144,35 @@ def test_frames_keep_the_hand_and_a_failing_detector_loses_no_frame(tmp_path, ho
     assert (frames[40]["hand"], frames[40]["hand_score"]) == (None, None)
 
 
+
+def test_a_detector_raising_any_error_is_named_in_one_line_and_in_the_trial(tmp_path, host):
+    """A ValueError from a third-party detector was a 37-line traceback, and the trial said
+    only 'recorder failed'."""
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=250, start_ns=start,
+                      detector={"plugin": "truth", "fail_after_frames": 40, "fail_with": "value"})
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    message = "detector 'truth' failed: ValueError: operands could not be broadcast"
+    with pytest.raises(PluginError, match=f"^{message}$"):
+        rec.run()
+    with Store(cfg.store_path) as store:
+        (trial,) = store.trials(rec.session.id)
+        assert trial["end_reason"] == f"recorder failed: {message}"
+        assert len(store.frames(trial["id"])) == 41
+
+
+def test_numpy_numbers_from_a_plugin_are_stored_as_numbers(tmp_path, host):
+    """np.float32 coordinates were stored as 4-byte blobs, and export then crashed."""
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=120, trials=1, duration=0.5,
+                      start_ns=start, detector={"plugin": "truth", "float32": True})
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    rec.run()
+    db = sqlite3.connect(cfg.store_path)
+    kinds = db.execute("select distinct typeof(u_px), typeof(v_px), typeof(confidence) "
+                       "from keypoints").fetchall()
+    assert kinds == [("real", "real", "real")]
+
 def test_unfinished_trials_become_incomplete_on_next_start(tmp_path, host):
     start = time.monotonic_ns() + int(0.1e9)
     cfg = make_config(tmp_path, host, go_s=[], n_frames=20, start_ns=start)

@@ -20,6 +20,7 @@ from concurrent.futures import Future
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
+import numpy as np
 import sqlite_utils
 
 from ..types import SessionInfo, TrialInfo
@@ -29,6 +30,15 @@ log = logging.getLogger(__name__)
 
 TRIAL_STATUSES = ("recording", "complete", "aborted", "incomplete")
 
+
+# A plugin may hand over numpy scalars (an ONNX model's float32 outputs, a tracker's <f4
+# records): sqlite3 would store them as raw bytes, so they go in as the numbers they are.
+for _type in (np.float16, np.float32, np.float64):
+    sqlite3.register_adapter(_type, float)
+for _type in (np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32,
+              np.uint64):
+    sqlite3.register_adapter(_type, int)
+sqlite3.register_adapter(np.bool_, bool)
 
 class StoreError(Exception):
     """The database cannot be opened or written (a full disk, read-only media, an I/O error):
