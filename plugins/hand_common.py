@@ -1,9 +1,9 @@
 """What the `onnx-hands` and `mediapipe-hands` detectors share, so they swap by one config line.
 
 Both run MediaPipe Hands' models and report one hand per frame the same way: the same
-options with the same defaults and checks, the same BGR input, MediaPipe's continuous image
-coordinates turned into the core's pixel centres (DESIGN §4: `u_px = X - 0.5`, `X = x *
-width`), a landmark extrapolated beyond the image given confidence 0, and MediaPipe's
+options with the same defaults and checks, the same BGR input, MediaPipe's image coordinates
+as the core's pixels (DESIGN §4: `u_px = X = x * width`, OpenCV's pixel
+centres), a landmark extrapolated beyond the image given confidence 0, and MediaPipe's
 mirrored handedness label turned into the subject's hand. A plugin-side module: the core
 never imports it.
 """
@@ -72,7 +72,12 @@ def check_image(image: np.ndarray, owner: str) -> None:
 
 def keypoints(landmarks: Iterable[tuple[float, float]], *, width: int, height: int,
               confidence: float) -> dict[str, Keypoint2D]:
-    """The 21 landmarks, in MediaPipe's continuous image px, as the core's keypoints.
+    """The 21 landmarks, in MediaPipe's image px (`X = x * width`), as the core's keypoints.
+
+    MediaPipe crops with OpenCV straight from `X`, so `X` is OpenCV's pixel coordinate, whose
+    (0, 0) is the centre of the top-left pixel as in DESIGN §4: `u_px = X`. (Turning an image
+    by 180° and its ROI with it gives the identical crop and `X' = W - 1 - X` exactly, which
+    only that reading makes a turn of the reported points too.)
 
     MediaPipe extrapolates landmarks beyond the image border (a wrist cut off by the frame);
     such a point gets confidence 0 so that estimators leave it out instead of trusting a
@@ -80,7 +85,7 @@ def keypoints(landmarks: Iterable[tuple[float, float]], *, width: int, height: i
     """
     points = {}
     for name, (x, y) in zip(HAND_LANDMARKS, landmarks):
-        u_px, v_px = float(x) - 0.5, float(y) - 0.5
+        u_px, v_px = float(x), float(y)
         inside = -0.5 <= u_px <= width - 0.5 and -0.5 <= v_px <= height - 0.5
         points[name] = Keypoint2D(name, u_px, v_px, confidence if inside else 0.0)
     return points

@@ -11,9 +11,9 @@ cleanly next to the core's OpenCV is explained in docs/mediapipe.md.
 `mediapipe` is imported only when a detector is created: importing it costs about a second
 and pulls in its graph runtime, which no other plugin needs.
 
-Coordinates: MediaPipe's normalised x spans the image's continuous width, 0 at the left edge
-of the first pixel, 1 at the right edge of the last; the core's pixel (0, 0) is the centre of
-the top-left pixel (DESIGN §4), hence `u_px = x * width - 0.5`.
+Coordinates: MediaPipe crops with OpenCV at `X = x * width`, OpenCV's pixel coordinate, whose
+(0, 0) is the centre of the top-left pixel as the core's (DESIGN §4), hence `u_px = x * width`
+(see `hand_common.keypoints`).
 """
 
 from __future__ import annotations

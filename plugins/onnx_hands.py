@@ -14,10 +14,10 @@ and recorder do not fight over the cores.
 
 Conventions match `mediapipe-hands` so the two can be swapped: keypoints are named as
 `types.HAND_LANDMARKS` (`index_finger_tip` answers to `index_tip` too), pixel centres are
-integers (DESIGN §4: `u_px = x * width - 0.5`), a point that MediaPipe extrapolates beyond the
-image gets confidence 0, and `hand` names the subject's hand in an unmirrored camera image
-(MediaPipe labels as if the image were a mirrored selfie). Other points carry the hand presence
-score as their confidence.
+integers (DESIGN §4: `u_px = x * width`, OpenCV's coordinate), a point that MediaPipe
+extrapolates beyond the image gets confidence 0, and `hand` names the subject's hand in an
+unmirrored camera image (MediaPipe labels as if the image were a mirrored selfie). Other points
+carry the hand presence score as their confidence.
 """
 
 from __future__ import annotations

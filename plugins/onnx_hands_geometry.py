@@ -5,10 +5,10 @@ hand-tracking graphs (palm_detection_cpu, palm_detection_detection_to_roi,
 hand_landmark_cpu, hand_landmark_landmarks_to_roi), so the ONNX detector sees the same crops
 and makes the same decisions as MediaPipe and its landmarks agree with MediaPipe's.
 
-Coordinates: MediaPipe's own continuous image coordinates, `X = x_normalised * width`, are used
-throughout (its crops are built from them with OpenCV, so reproducing its numbers means using
-them too). The plugin converts to the core's pixel-centre convention (`u_px = X - 0.5`) only
-when it reports keypoints.
+Coordinates: MediaPipe's own image coordinates, `X = x_normalised * width`, are used
+throughout. Its crops are built from them with OpenCV, so they are OpenCV's pixel coordinates,
+centres at integers, which is the core's convention too (DESIGN §4): the plugin reports
+`u_px = X`.
 """
 
 from __future__ import annotations

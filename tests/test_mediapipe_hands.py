@@ -49,11 +49,12 @@ def test_a_mediapipe_without_solutions_is_reported(tmp_path, monkeypatch):
 
 
 def test_pixels_follow_the_core_convention():
-    """x = 0.5 is the middle of the image: pixel 319.5 of 640 with centres at integers."""
+    """MediaPipe's X = x * width is OpenCV's pixel coordinate (it crops with it), centres at
+    integers as the core's: x = 0.5 of 640 is pixel 320 (onnx-hands shows why, exactly)."""
     normalised = [(0.5, 0.5)] * 20 + [(-0.1, 0.5)]
     points = mph.landmarks_to_points(normalised, width=640, height=480)
     assert list(points) == list(HAND_LANDMARKS)
-    assert points["wrist"].u_px == pytest.approx(319.5) and points["wrist"].v_px == pytest.approx(239.5)
+    assert points["wrist"].u_px == pytest.approx(320.0) and points["wrist"].v_px == pytest.approx(240.0)
     assert points["wrist"].confidence == 1.0
     assert points["pinky_tip"].confidence == 0.0  # outside the image: a guess, not a sighting
 

@@ -15,7 +15,7 @@ import pytest
 from edge_agent import models
 from edge_agent.plugins import PluginHost
 from edge_agent.types import Frame, PluginError
-from edge_agent_plugins import onnx_hands
+from edge_agent_plugins import hand_common, onnx_hands
 from edge_agent_plugins import onnx_hands_geometry as geo
 
 HANDS = Path(__file__).parent / "data" / "hands"
@@ -189,6 +189,27 @@ def test_model_and_hand_are_enumerated_options():
 
 # -- real photos ------------------------------------------------------------------------------
 
+
+
+def test_reported_pixels_turn_with_the_image(still):
+    """Pixel centres are where DESIGN §4 puts them: turn the photo by 180° (pixel u goes to
+    W - 1 - u) and the ROI with it, and the crop is the same, so the model says the same, and
+    the reported points must turn too. With `u_px = X - 0.5` they were 1 px off."""
+    image = photo("hand_side_src.jpg")
+    height, width = image.shape[:2]
+    turned = np.ascontiguousarray(image[::-1, ::-1])
+    roi = still.palm_rois(image)[0]
+    roi_turned = geo.Roi(width - 1 - roi.cx, height - 1 - roi.cy, roi.w, roi.h,
+                         geo.normalize_radians(roi.rotation + math.pi))
+    crops = [still._landmark_crop(image, roi).astype(int),
+             still._landmark_crop(turned, roi_turned).astype(int)]
+    assert np.abs(crops[0] - crops[1]).max() <= 1  # the same crop, but for fixed-point rounding
+    points = [hand_common.keypoints(still.landmarks(img, r).landmarks.tolist(), width=width,
+                                    height=height, confidence=1.0)
+              for img, r in ((image, roi), (turned, roi_turned))]
+    off = np.array([[q.u_px - (width - 1 - p.u_px), q.v_px - (height - 1 - p.v_px)]
+                    for p, q in zip(points[0].values(), points[1].values())])
+    assert np.all(np.abs(off.mean(axis=0)) < 0.05) and np.abs(off).max() < 0.5, off
 
 @pytest.mark.parametrize("name", POSITIVES)
 def test_finds_the_hand_in_real_photos(still, name):

@@ -198,8 +198,16 @@ class Store:
             "order by kind, name", [session_id])
 
     def trials(self, session_id: int) -> list[dict[str, Any]]:
-        return self._rows(
+        """The session's trials; one still `recording` (live, or its recorder died and none
+        has started since) has the counts of its stored frames, not the row's empty ones."""
+        rows = self._rows(
             "select * from trials where session_id = ? order by idx", [session_id])
+        for row in rows:
+            if row["status"] == "recording":
+                for column, query in _SO_FAR.items():
+                    row[column] = self.db.execute(query.format(trial="?"),
+                                                  [row["id"]]).fetchone()[0]
+        return rows
 
     def events(self, trial_id: int) -> list[dict[str, Any]]:
         return self._rows(
@@ -405,15 +413,22 @@ def mark_unfinished_incomplete(db: sqlite_utils.Database) -> int:
     its `finish_trial` would have, so they are taken from those frames: the frame count,
     the drops the recorder saw before each frame (`dropped_before`, from seq gaps) and the
     last frame's time (left empty when no frame was stored)."""
+    so_far = ", ".join(f"{column} = ({query.format(trial='trials.id')})"
+                       for column, query in _SO_FAR.items())
     cur = db.execute(
         "update trials set status = 'incomplete', end_reason = coalesce(end_reason, "
-        "'recorder stopped before the trial finished'), "
-        "n_frames = (select count(*) from frames f where f.trial_id = trials.id), "
-        "n_dropped = (select coalesce(sum(f.dropped_before), 0) from frames f "
-        "where f.trial_id = trials.id), "
-        "end_t_ns = (select max(f.t_ns) from frames f where f.trial_id = trials.id) "
-        "where status = 'recording'")
+        f"'recorder stopped before the trial finished'), {so_far} where status = 'recording'")
     return cur.rowcount
+
+
+#: What a trial's stored frames say of it, for a trial whose row was never finished: its frame
+#: count, the drops seen before each frame (seq gaps) and its last frame's time.
+_SO_FAR = {
+    "n_frames": "select count(*) from frames f where f.trial_id = {trial}",
+    "n_dropped": "select coalesce(sum(f.dropped_before), 0) from frames f "
+                 "where f.trial_id = {trial}",
+    "end_t_ns": "select max(f.t_ns) from frames f where f.trial_id = {trial}",
+}
 
 
 def create_session(db: sqlite_utils.Database, *, subject: str, config: dict[str, Any],

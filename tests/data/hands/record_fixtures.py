@@ -9,7 +9,7 @@ It talks to mediapipe directly, not through the `mediapipe-hands` plugin, so the
 are a reference for that plugin too. Every photo is processed on its own graph in
 static-image mode (palm detection on each image), with both models, and everything MediaPipe
 returns is kept: normalised landmarks, their pixel position in the core's convention
-(`u_px = x * width - 0.5`, pixel centres at integers), world landmarks in mm and handedness.
+(`u_px = x * width`, OpenCV's pixel coordinate with centres at integers), world landmarks in mm and handedness.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def record_image(mp_hands, path: Path, complexity: int) -> list[dict]:
             "handedness_score": handed.classification[0].score,
             "landmarks": [
                 {"name": name, "x": lm.x, "y": lm.y, "z": lm.z,
-                 "u_px": lm.x * width - 0.5, "v_px": lm.y * height - 0.5}
+                 "u_px": lm.x * width, "v_px": lm.y * height}
                 for name, lm in zip(LANDMARKS, lms.landmark)
             ],
             "world_mm": [
@@ -105,8 +105,8 @@ def main() -> None:
             "python": sys.version.split()[0],
             "model_sha256": models,
         },
-        "pixel_convention": "u_px = x * width - 0.5, v_px = y * height - 0.5 (pixel centres "
-                            "at integers, DESIGN §4)",
+        "pixel_convention": "u_px = x * width, v_px = y * height (OpenCV's pixel coordinate, "
+                            "centres at integers, DESIGN §4)",
         "images": images,
     }
     OUT.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
