@@ -107,6 +107,10 @@ def test_recovery_takes_a_cut_trials_counts_and_end_from_its_stored_frames(tmp_p
                                           source_health=None))
     writer.close()  # as if killed: trials 1 and 2 are still `recording`
     with Store(tmp_path / "cut.db") as store:
+        # read before any recorder starts again: the stored frames already give the counts
+        exported = session_export(store, session.id)["trials"][0]
+        assert (exported["status"], exported["n_frames"], exported["n_dropped"],
+                exported["end_t_ns"]) == ("incomplete", 6, 4, 220)
         assert store.mark_unfinished_incomplete() == 2
         rows = {t["idx"]: t for t in store.trials(session.id)}
         summary = lambda t: (t["status"], t["n_frames"], t["n_dropped"], t["end_t_ns"])
