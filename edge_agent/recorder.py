@@ -196,6 +196,10 @@ class Recorder:
             # Capture starts at once, into the inbox: a camera's own queue is short.
             self._open_devices(ctx)
             self._start_capture()
+            if self.stop_requested.is_set():
+                # stopped (SIGTERM) while the devices opened: nothing was recorded, so no
+                # session is left behind either
+                return self.results
             self.session, self.video_dir = self.writer.run(
                 lambda db: self._open_session(db, plugins))
             info = source_health.report(self.source, "info")

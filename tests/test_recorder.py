@@ -435,6 +435,17 @@ def test_a_video_folder_that_cannot_be_made_leaves_no_session(tmp_path, host):
     with Store(cfg.store_path) as store:
         assert store.sessions() == []
 
+
+def test_a_stop_during_start_up_leaves_no_session(tmp_path, host):
+    """SIGTERM while a slow device started left an empty session and video folder."""
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=100, start_ns=0)
+    rec = Recorder(cfg, host)
+    rec.request_stop()  # as the signal handler does, before the session exists
+    assert rec.run() == []
+    with Store(cfg.store_path) as store:
+        assert store.sessions() == []
+    assert not (tmp_path / "videos").exists()
+
 def test_two_databases_in_one_folder_keep_their_own_videos(tmp_path, host):
     paths = {}
     for name in ("P001.db", "P002.db"):
