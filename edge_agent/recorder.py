@@ -30,13 +30,15 @@ from __future__ import annotations
 
 import collections
 import datetime as dt
+import fcntl
 import logging
+import os
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, TextIO
 
 import numpy as np
 
@@ -183,6 +185,11 @@ class Recorder:
         cfg = self.config
         self.writer = Writer(cfg.store_path)
         try:
+            lock = _hold_recorder_lock(cfg.store_path)
+        except RecorderError:
+            self.writer.close()
+            raise
+        try:
             self.writer.run(st.mark_unfinished_incomplete)
             ctx = self._context()
             providers = self._providers()
@@ -213,7 +220,10 @@ class Recorder:
             self._failure = str(exc)
             raise
         finally:
-            self._shutdown()
+            try:
+                self._shutdown()
+            finally:
+                lock.close()
         return self.results
 
     # -- set-up ------------------------------------------------------------------------------
@@ -710,6 +720,31 @@ class Recorder:
 class RecorderError(Exception):
     """Recording cannot go on (e.g. the database cannot be written); committed data is safe."""
 
+
+
+def _hold_recorder_lock(store_path: Path) -> TextIO:
+    """The open lock file that makes this the one recorder of `store_path`, released when it
+    is closed or the process dies. A second recorder would take the first one's live trial
+    for a dead one's and mark it incomplete."""
+    path = store_path.with_name(store_path.name + ".recorder.lock")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(path, "a+", encoding="ascii")
+    except OSError as exc:
+        raise RecorderError(f"{path}: cannot create the recorder lock: {exc}") from None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        owner = fh.read().strip() or "unknown"
+        fh.close()
+        raise RecorderError(f"{store_path}: another recorder (pid {owner}) is recording into "
+                            "this database; stop it first") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
 
 def _drop_go(go: Event, why: str) -> None:
     log.warning("GO at t_ns=%d starts no trial (%s); stored as an event", go.t_ns, why)

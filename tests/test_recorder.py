@@ -446,6 +446,30 @@ def test_a_stop_during_start_up_leaves_no_session(tmp_path, host):
         assert store.sessions() == []
     assert not (tmp_path / "videos").exists()
 
+
+def test_a_second_recorder_on_one_database_is_refused_and_leaves_the_first_alone(tmp_path,
+                                                                                 host):
+    """It marked the first recorder's live trial incomplete, as if its recorder had died."""
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=400, trials=1, duration=3.0,
+                      start_ns=start)
+    first = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    runner = threading.Thread(target=first.run)
+    runner.start()
+    try:
+        deadline = time.monotonic() + 10
+        while first.trial is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert first.trial is not None
+        with pytest.raises(recorder_mod.RecorderError, match="another recorder .* is recording"):
+            Recorder(cfg, host).run()
+        with Store(cfg.store_path) as store:
+            assert [t["status"] for t in store.trials(first.session.id)] == ["recording"]
+    finally:
+        runner.join(timeout=30)
+    assert [r.status for r in first.results] == ["complete"]
+    Recorder(cfg, host).run()  # the lock goes with the first recorder
+
 def test_two_databases_in_one_folder_keep_their_own_videos(tmp_path, host):
     paths = {}
     for name in ("P001.db", "P002.db"):
