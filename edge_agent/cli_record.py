@@ -121,13 +121,22 @@ def demo(workdir: Path, trials: int, detector: str, as_json: bool) -> None:
     check_output(workdir, directory=True, make_parents=True)
     try:
         report = run_demo(workdir, get_host(), trials=trials, detector=detector)
-    except ConfigError as exc:
+    except (ConfigError, PluginUnavailable) as exc:  # an unknown or unprovisioned detector
         fail_usage(str(exc))
     except (RecorderError, StoreError, PluginError) as exc:
         fail_runtime(str(exc))
+    missing = trials - len(report["results"])
     if as_json:
         emit_json({k: v for k, v in report.items() if k != "results"})
-        return
+    else:
+        _print_demo(report)
+    if missing:
+        fail_runtime(f"{missing} of {trials} trials were not recorded: their GO cue was not "
+                     "received (on an overloaded machine the agent may start after the first "
+                     f"cue); the session is in {report['db']}")
+
+
+def _print_demo(report: dict[str, Any]) -> None:
     _print_results(report["results"], report["truth"])
     for t in report["trials"]:
         em = t["camera_vs_em"]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,10 @@ from .types import CLINICAL_POINTS
 
 DEMO_PERIOD_S = 8.0
 DEMO_FIRST_GO_S = 1.5
+#: From the demo's set-up to its scene's start: the agent opens its devices and plugins meanwhile.
+DEMO_LEAD_S = 2.5
+#: How long after the last trial's time the demo waits before it ends the session anyway.
+DEMO_GRACE_S = 30.0
 DEMO_FPS = 60
 DEMO_SIZE = (640, 480)
 EM_SENSORS = {"0A": "thumb_tip", "0B": "index_tip", "0C": "wrist"}
@@ -53,7 +58,13 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
         raise config_mod.ConfigError(
             f"demo: detector {detector!r} gives neither markers nor hand landmarks")
     db = workdir / config_mod.DEFAULT_STORE
-    start_ns = time.monotonic_ns() + int(1.0e9)
+    clip = None
+    if "markers" not in provides:  # built first: on a slow box it takes seconds
+        clip = photo_clip.build_clip(workdir / "hand-clip.avi", period_s=DEMO_PERIOD_S,
+                                     first_go_s=DEMO_FIRST_GO_S, fps=DEMO_FPS, size=DEMO_SIZE)
+    # The first GO comes DEMO_LEAD_S + DEMO_FIRST_GO_S from now: the agent must be listening
+    # by then (a GO sent before the port is open is lost).
+    start_ns = time.monotonic_ns() + int(DEMO_LEAD_S * 1e9)
     scenario = Scenario(n_trials=trials, period_s=DEMO_PERIOD_S, first_go_s=DEMO_FIRST_GO_S, seed=0)
     go_ns = [start_ns + int(round(g * 1e9)) for g in scenario.go_times_s]
     calibration = workdir / "demo-camera.json"
@@ -76,8 +87,6 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
         aurora.pose_fn = _em_pose(scenario, aurora, start_ns)
         raw["tracker"] = [{"plugin": "ndi-aurora", "port": aurora.port, "sensors": EM_SENSORS}]
     else:
-        clip = photo_clip.build_clip(workdir / "hand-clip.avi", period_s=DEMO_PERIOD_S,
-                                     first_go_s=DEMO_FIRST_GO_S, fps=DEMO_FPS, size=DEMO_SIZE)
         calibration.write_text(json.dumps(photo_clip.camera_calibration(*DEMO_SIZE), indent=2))
         raw["source"] = {"plugin": "file", "path": str(clip), "loop": True, "realtime": True,
                          "start_ns": start_ns}
@@ -86,7 +95,15 @@ def run_demo(workdir: Path, host: PluginHost, *, trials: int = 5,
     cfg = config_mod.parse(raw, host, base_dir=workdir)
     with box, (aurora or contextlib.nullcontext()):
         recorder = Recorder(cfg, host, workdir=workdir)
-        results = recorder.run()
+        # A GO lost all the same (sent before the agent listened) leaves the session waiting
+        # for a trial that never comes: end it after the last one's time instead of hanging.
+        deadline_s = (go_ns[-1] - time.monotonic_ns()) / 1e9 + DEMO_PERIOD_S + DEMO_GRACE_S
+        watchdog = threading.Timer(deadline_s, recorder.request_stop)
+        watchdog.start()
+        try:
+            results = recorder.run()
+        finally:
+            watchdog.cancel()
     if "markers" not in provides:
         scenario = None  # a moved photo has no metric ground truth
     truth = [{k: scenario.truth_metrics(i).get(k) for k in TRUTH_METRICS} if scenario else {}
@@ -128,9 +145,12 @@ def camera_vs_em(store: Store, trial_id: int, params: Any) -> dict[str, Any]:
     t_s = np.array(t_ns) / 1e9
     em = compare.group_by_sensor((r["sensor"], r["t_ns"] / 1e9, (r["x_mm"], r["y_mm"], r["z_mm"]))
                                  for r in em_rows)
-    result = compare.compare(
-        compare.camera_series(t_s, cam["thumb_tip"], cam["index_tip"], cam["wrist"], params),
-        compare.em_series(em, params), offset_s=0.0)
+    try:
+        result = compare.compare(
+            compare.camera_series(t_s, cam["thumb_tip"], cam["index_tip"], cam["wrist"], params),
+            compare.em_series(em, params), offset_s=0.0)
+    except compare.CompareInputError:  # nothing to compare in this trial (no overlap)
+        return {}
     return {k: result[k] for k in ("aperture_mm", "wrist_speed_mm_s")}
 
 

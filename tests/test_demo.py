@@ -2,6 +2,7 @@
 synthetic ground truth within 5%."""
 
 import json
+import os
 import sqlite3
 import subprocess
 import sys
@@ -77,3 +78,34 @@ def test_demo_rejects_an_unknown_detector(tmp_path):
     res = subprocess.run([sys.executable, "-m", "edge_agent", "demo", "--workdir", str(tmp_path),
                           "--detector", "nope"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "unknown detector 'nope' (available:" in res.stderr
+
+
+def test_demo_with_unprovisioned_models_is_one_line_and_exit_2(tmp_path):
+    """It was a PluginUnavailable traceback with exit 1."""
+    env = {**os.environ, "EDGE_AGENT_DATA_DIR": str(tmp_path / "no-models")}
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "demo", "--workdir",
+                          str(tmp_path / "w"), "--trials", "1", "--detector", "onnx-hands"],
+                         capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "run edge-agent models provision" in lines[0], res.stderr
+
+
+def test_a_demo_whose_go_is_lost_ends_and_says_so(tmp_path, monkeypatch):
+    """A GO sent before the agent listened (a slow start) left the demo waiting forever."""
+    from click.testing import CliRunner
+
+    from edge_agent import cli_record  # noqa: F401 - registers demo
+    from edge_agent import demo as demo_mod
+    from edge_agent.cli import cli
+    from hil_mocks import trigger_box
+
+    class LosesTheFirstGo(trigger_box.TriggerBox):
+        def __init__(self, *args, go_schedule_ns=(), **kwargs):
+            super().__init__(*args, go_schedule_ns=list(go_schedule_ns)[1:], **kwargs)
+
+    monkeypatch.setattr(trigger_box, "TriggerBox", LosesTheFirstGo)
+    monkeypatch.setattr(demo_mod, "DEMO_GRACE_S", 1.0)
+    res = CliRunner().invoke(cli, ["demo", "--workdir", str(tmp_path), "--trials", "2"])
+    assert res.exit_code == 1, res.output
+    assert "1 of 2 trials were not recorded: their GO cue was not received" in res.output
