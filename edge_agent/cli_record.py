@@ -217,7 +217,9 @@ def process(video: Path, detector: str, estimator: str, calibration: Path | None
             by_name = {canonical_name(p.name): p for p in pts.points.values()}
             rows.append((frame.seq, t_s, [by_name.get(n) for n in CLINICAL_POINTS]))
     except PluginError as exc:
-        fail_runtime(str(exc))
+        # on the first frame it is the input a plugin refuses (a calibration for another
+        # image size, none where one is needed): bad input; later it is a runtime failure
+        (fail_runtime if rows else fail_usage)(str(exc))
     finally:
         source.close()
     if not rows:

@@ -120,3 +120,16 @@ def test_an_estimator_needing_a_calibration_says_which_option(marker_video, tmp_
     res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator",
                       "marker-depth", "--out", tmp_path / "t.csv")
     assert res.returncode == 2 and "needs --calibration" in res.stderr, res.stderr
+
+
+def test_a_calibration_for_another_image_size_is_bad_input(tmp_path):
+    """hand-pnp found it at the first frame and exited 1, as if the run had failed."""
+    from hil_mocks import photo_clip
+
+    clip = photo_clip.build_clip(tmp_path / "clip.avi", period_s=1.0, first_go_s=0.1)
+    (tmp_path / "cam.json").write_text(json.dumps(photo_clip.camera_calibration(1280, 720)))
+    res = run_process(clip, "--detector", "onnx-hands", "--estimator", "hand-pnp",
+                      "--calibration", tmp_path / "cam.json", "--out", tmp_path / "t.csv")
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "the calibration is for 1280×720 images" in lines[0], res.stderr
