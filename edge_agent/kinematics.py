@@ -53,7 +53,9 @@ def uniform_grid(t_s: np.ndarray) -> np.ndarray:
 
 def resample(t_s: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float) -> np.ndarray:
     """Linear interpolation of (N, D) `x` onto `grid`, NaN where the nearest valid samples
-    around a grid point are more than `max_gap_s` apart."""
+    around a grid point are more than `max_gap_s` apart. A grid point up to half a grid step
+    beyond the first or last sample takes that sample's value: a uniform grid over jittered
+    stamps may overshoot the last one by a fraction of a step, and its end must not be lost."""
     x = np.asarray(x, dtype=float).reshape(len(t_s), -1)
     out = np.full((len(grid), x.shape[1]), np.nan)
     valid = np.all(np.isfinite(x), axis=1)
@@ -64,7 +66,8 @@ def resample(t_s: np.ndarray, x: np.ndarray, grid: np.ndarray, max_gap_s: float)
     lo = np.clip(idx - 1, 0, len(tv) - 1)
     hi = np.clip(idx, 0, len(tv) - 1)
     exact = np.isclose(tv[hi], grid, rtol=0, atol=1e-9) | np.isclose(tv[lo], grid, rtol=0, atol=1e-9)
-    inside = (grid >= tv[0] - 1e-9) & (grid <= tv[-1] + 1e-9)
+    reach = 0.5 * float(grid[1] - grid[0]) if len(grid) > 1 else 0.0
+    inside = (grid >= tv[0] - reach - 1e-9) & (grid <= tv[-1] + reach + 1e-9)
     span = tv[hi] - tv[lo]
     ok = inside & (exact | (span <= max_gap_s + 1e-9))
     for d in range(x.shape[1]):

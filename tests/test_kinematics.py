@@ -143,3 +143,17 @@ def test_sample_at_reads_the_first_sample_after_a_gap():
     got = kin.sample_at(t, x, np.array([0.25, 0.35, 0.4, 0.4 - 1e-12, 0.45]), clamp=False)
     assert np.isnan(got[0]) and np.isnan(got[1])
     assert got[2:].tolist() == pytest.approx([4.0, 4.0, 4.5])
+
+
+def test_the_last_frame_keeps_its_aperture_and_speed_when_the_grid_overshoots_it():
+    """The uniform grid over jittered stamps ended 0.14 ms after the last frame; that grid
+    point was NaN, and the trajectory CSV's last row lost aperture and wrist speed."""
+    t = np.arange(120) / 60.0
+    t[-1] -= 0.0004  # the last frame stamped a little early
+    wrist = np.c_[100 * t, np.zeros_like(t), np.full_like(t, 500.0)]
+    thumb, index = wrist + [0, 0, 0], wrist + [0, 60.0, 0]
+    k = kin.compute(t, thumb, index, wrist, kin.KinematicsParams())
+    assert k.t_s[-1] > t[-1]
+    last = kin.sample_at(k.t_s, k.aperture_mm, t[-1:], clamp=True)
+    speed = kin.sample_at(k.t_s, k.wrist_speed_mm_s, t[-1:], clamp=True)
+    assert last[0] == pytest.approx(60.0, abs=0.01) and speed[0] == pytest.approx(100, rel=0.05)
