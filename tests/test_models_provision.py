@@ -101,6 +101,19 @@ def test_missing_models_tell_the_user_to_provision(tmp_path, monkeypatch):
         name: "missing" for name in models.CATALOG}
 
 
+
+@pytest.mark.parametrize("files", [[1, 2], None, {"a.onnx": 3}])
+def test_a_malformed_manifest_counts_as_none(tmp_path, monkeypatch, files):
+    """`models list` crashed with AttributeError/TypeError on it."""
+    monkeypatch.setenv(models.DATA_DIR_ENV, str(tmp_path))
+    (tmp_path / models.MANIFEST).write_text(json.dumps({"converter_version": 6,
+                                                        "files": files}))
+    name = next(iter(models.CATALOG))
+    (tmp_path / name).write_bytes(b"x")
+    assert models.read_manifest(tmp_path) is None and models.out_of_date(tmp_path)
+    listing = json.loads(run("models", "list", "--json").output)
+    assert {m["name"]: m["state"] for m in listing["models"]}[name] == "unknown"
+
 def fake_mediapipe(root, originals):
     """An installed-looking `mediapipe` package under `root` holding the model files."""
     for name, data in originals.items():

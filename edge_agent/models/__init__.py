@@ -75,12 +75,19 @@ def missing(names: list[str] | tuple[str, ...], directory: str | Path | None = N
 
 
 def read_manifest(directory: str | Path | None = None) -> dict | None:
-    """The models directory's manifest, or None when there is none or it is not a JSON object."""
+    """The models directory's manifest, or None when there is none or it is not one (not a JSON
+    object, or its `files` not a table of names and hashes): provisioning then writes it again,
+    and the files count as unknown."""
     try:
         manifest = json.loads((data_dir(directory) / MANIFEST).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    return manifest if isinstance(manifest, dict) else None
+    if not isinstance(manifest, dict):
+        return None
+    files = manifest.get("files", {})
+    if not (isinstance(files, dict) and all(isinstance(v, str) for v in files.values())):
+        return None
+    return manifest
 
 
 def out_of_date(directory: str | Path | None = None) -> bool:
