@@ -32,6 +32,10 @@ MARKER_NAMES = ("thumb_tip", "index_tip", "wrist", "dorsum_1", "dorsum_2")
 #: Clinical aliases: a detector may name a point either way.
 ALIASES = {"index_finger_tip": "index_tip"}
 
+#: Every point name the core knows: what an EM sensor may be named, so that its samples line
+#: up with a detector's points.
+KEYPOINT_NAMES = frozenset(HAND_LANDMARKS) | frozenset(MARKER_NAMES) | frozenset(ALIASES.values())
+
 
 @dataclass(slots=True)
 class Frame:

@@ -49,6 +49,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, PluginContext, PluginError, TrackerSample
 
+from .sensor_names import sensor_map
 from .serial_common import FaultLog
 
 
@@ -72,6 +73,7 @@ class EmCsv:
         self._stats: Counter[str] = Counter()
         self.fault = FaultLog(self.source, self._stats, self.log)
         self._check_options()
+        self._rename = sensor_map(options["sensors"], self.source)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.rows: list[_Row] = []
@@ -126,7 +128,6 @@ class EmCsv:
             return index[name]
 
         t_col = col(o["time_column"]) if o["time_column"] else None
-        rename = {str(k): str(v) for k, v in o["sensors"].items()}
         if o["layout"] == "long":
             s_col = col(o["sensor_column"])
             layout = [(None, [col(c) for c in o["position_columns"]],
@@ -136,42 +137,55 @@ class EmCsv:
             layout = [(sensor, [col(c) for c in cols[:3]], [col(c) for c in cols[3:]])
                       for sensor, cols in o["columns"].items()]
         rows: list[_Row] = []
-        last_t = -math.inf
-        for n, cells in enumerate(reader, start=1):
-            line_no = o["skip_rows"] + 1 + n
-            if not any(c.strip() for c in cells):
-                continue
-            if t_col is not None:
-                t = self._number(cells, t_col)
-                if t is None or not math.isfinite(t):
-                    self.fault("malformed_row", f"line {line_no}: time {_cell(cells, t_col)!r}")
-                    continue
-                t *= o["time_scale_s"]
-            else:
-                t = (n - 1) / o["sample_rate_hz"]
-            if t < last_t:
-                self.fault("time_backwards", f"line {line_no}")
-                continue
-            last_t = t
-            for sensor, pos_cols, quat_cols in layout:
-                name = sensor if s_col is None else _cell(cells, s_col).strip()
-                if not name:
-                    self.fault("malformed_row", f"line {line_no}: no sensor")
-                    continue
-                pos = [self._number(cells, c) for c in pos_cols]
-                if any(v is None for v in pos):
-                    self._stats["missing_values"] += 1
-                    continue
-                quat = [self._number(cells, c) for c in quat_cols] if quat_cols else [1.0, 0, 0, 0]
-                if any(v is None for v in quat):
-                    quat = [math.nan] * 4
-                k = o["length_scale_mm"]
-                rows.append(_Row(t, rename.get(name, name), n,
-                                 (pos[0] * k, pos[1] * k, pos[2] * k, *quat)))  # type: ignore[operator]
+        # Time must not go back for a sensor; an export may list one sensor after another
+        # (long layout), so each sensor keeps its own last time.
+        last_t: dict[str | None, float] = {}
+        try:
+            for n, cells in enumerate(reader, start=1):
+                self._row(rows, last_t, n, cells, t_col, s_col, layout)
+        except csv.Error as exc:  # a stray quote swallows the rest of the file into one field
+            raise self._fail(f"line {o['skip_rows'] + reader.line_num}: {exc}") from None
         if not rows:
             raise self._fail("no usable samples")
+        rows.sort(key=lambda r: r.t_s)  # replayed in time order, whatever the file's order
         self._stats["rows"] = len(rows)
         return rows
+
+    def _row(self, rows: list[_Row], last_t: dict[str | None, float], n: int, cells: list[str],
+             t_col: int | None, s_col: int | None, layout: list) -> None:
+        """One CSV row → its samples in `rows`; a bad row is counted as a fault and skipped."""
+        o = self.options
+        line_no = o["skip_rows"] + 1 + n
+        if not any(c.strip() for c in cells):
+            return
+        if t_col is not None:
+            t = self._number(cells, t_col)
+            if t is None or not math.isfinite(t):
+                self.fault("malformed_row", f"line {line_no}: time {_cell(cells, t_col)!r}")
+                return
+            t *= o["time_scale_s"]
+        else:
+            t = (n - 1) / o["sample_rate_hz"]
+        sensor_of_row = None if s_col is None else _cell(cells, s_col).strip()
+        if t < last_t.get(sensor_of_row, -math.inf):
+            self.fault("time_backwards", f"line {line_no}")
+            return
+        last_t[sensor_of_row] = t
+        for sensor, pos_cols, quat_cols in layout:
+            name = sensor if s_col is None else sensor_of_row
+            if not name:
+                self.fault("malformed_row", f"line {line_no}: no sensor")
+                continue
+            pos = [self._number(cells, c) for c in pos_cols]
+            if any(v is None for v in pos):
+                self._stats["missing_values"] += 1
+                continue
+            quat = [self._number(cells, c) for c in quat_cols] if quat_cols else [1.0, 0, 0, 0]
+            if any(v is None for v in quat):
+                quat = [math.nan] * 4
+            k = o["length_scale_mm"]
+            rows.append(_Row(t, self._rename.get(name, name), n,
+                             (pos[0] * k, pos[1] * k, pos[2] * k, *quat)))  # type: ignore[operator]
 
     def _number(self, cells: list[str], i: int) -> float | None:
         text = _cell(cells, i).strip()

@@ -37,6 +37,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import DeviceLost, PluginContext, PluginError, TrackerSample
 
+from .sensor_names import sensor_map
 from .serial_common import (DeviceClock, ProtocolError, SerialDevice,
                             clock_window_option, pyserial_missing, serial_options)
 
@@ -132,7 +133,7 @@ class NdiAurora(SerialDevice):
         if self.baudrate not in COMM_CODES:
             raise PluginError(f"{self.source}: baudrate {self.baudrate} is not one the Aurora "
                               f"offers ({', '.join(map(str, sorted(COMM_CODES)))})")
-        self.sensors = {str(k).upper(): str(v) for k, v in options["sensors"].items()}
+        self.sensors = sensor_map(options["sensors"], self.source, key=str.upper)
         self.frame_rate_hz: float = options["frame_rate_hz"]
         self.poll_interval_s: float = options["poll_interval_s"]
         self.reply_timeout_s: float = options["reply_timeout_s"]

@@ -39,6 +39,7 @@ from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
 from edge_agent.types import DeviceLost, PluginContext, PluginError, TrackerSample
 
+from .sensor_names import sensor_map
 from .serial_common import (DeviceClock, ProtocolError, SerialDevice,
                             clock_window_option, pyserial_missing, serial_options)
 
@@ -200,18 +201,18 @@ class PolhemusLiberty(SerialDevice):
 
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         super().__init__(options, ctx)
-        self.sensors = {str(k): str(v) for k, v in options["sensors"].items()}
-        try:
-            stations = {int(k) for k in self.sensors}
+        try:  # "01" is station 1, as the records number it
+            self.sensors = sensor_map(options["sensors"], self.source,
+                                      key=lambda k: str(int(k)))
         except ValueError:
             raise PluginError(f"{self.source}: sensors keys must be station numbers such as "
-                              f"\"1\", got {sorted(self.sensors)}") from None
-        if any(not 1 <= s <= 16 for s in stations):
+                              f"\"1\", got {sorted(map(str, options['sensors']))}") from None
+        if any(not 1 <= int(s) <= 16 for s in self.sensors):
             raise PluginError(f"{self.source}: station numbers run from 1 to 16")
         self.frame_rate_hz: float = options["frame_rate_hz"]
         if self.frame_rate_hz <= 0:
             raise PluginError(f"{self.source}: frame_rate_hz must be positive")
-        needed = self.frame_rate_hz * len(stations or [1]) * (HEADER + BODY.size) * 10
+        needed = self.frame_rate_hz * len(self.sensors or [1]) * (HEADER + BODY.size) * 10
         if needed > self.baudrate:
             self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
                           "but on RS-232 frames will back up", self.source, needed, self.baudrate)

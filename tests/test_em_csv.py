@@ -108,3 +108,33 @@ def test_missing_file_names_the_path(host, tmp_path):
     dev = host.get("tracker", "em-csv").create({"path": "gone.csv"}, sink.ctx)
     with pytest.raises(PluginError, match="gone.csv: cannot read"):
         dev.start()
+
+
+def test_a_long_export_listing_one_sensor_after_another_is_replayed_whole(host, tmp_path):
+    """The time check ran across sensors: two thirds of such a file were dropped as going back
+    in time."""
+    sink = Sink()
+    rows = [f"{i / 100:.2f},{name},{i},0,0,1,0,0,0"
+            for name in ("thumb_tip", "index_tip", "wrist") for i in range(50)]
+    dev = make(host, tmp_path, sink, "t_s,sensor,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
+               + "\n".join(rows) + "\n", realtime=False)
+    dev.start()
+    assert wait_for(lambda: dev.finished, 2)
+    dev.close()
+    assert "time_backwards" not in dev.stats and len(sink.samples) == 150
+    assert [s.t_ns for s in sink.samples] == sorted(s.t_ns for s in sink.samples)
+
+
+def test_a_stray_quote_is_a_clear_error_naming_the_line(host, tmp_path):
+    rows = [f"{i / 100:.2f},wrist,1,2,3,1,0,0,0" for i in range(6000)]  # > the 128 kB field limit
+    rows[5] = '0.05,wrist,"1.5,2,3,1,0,0,0'
+    dev = make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
+               + "\n".join(rows) + "\n")
+    with pytest.raises(PluginError, match=r"em.csv: line \d+: field larger than field limit"):
+        dev.start()
+
+
+def test_sensor_names_must_be_keypoints(host, tmp_path):
+    with pytest.raises(PluginError, match=r"sensors 'Sensor 1' = 'thumbtip' is not a keypoint"):
+        make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm\n0,a,1,2,3\n",
+             sensors={"Sensor 1": "thumbtip"})

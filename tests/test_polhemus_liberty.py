@@ -241,6 +241,16 @@ def test_sensor_keys_must_be_stations(host):
         make_liberty(host, "/dev/null", Sink(), sensors={"0A": "wrist"})
 
 
+def test_sensor_names_must_be_keypoints_and_keys_may_be_padded(host):
+    """"01" passed the check but never matched station 1; "thumbtip" or 3 recorded a
+    session whose EM reference lined up with nothing."""
+    dev = make_liberty(host, "/dev/null", Sink(), sensors={"01": "thumb_tip", "2": "wrist"})
+    assert dev.sensors == {"1": "thumb_tip", "2": "wrist"}
+    for bad in ("thumbtip", 3, ["wrist"]):
+        with pytest.raises(PluginError, match=r"sensors '1' = .* is not a keypoint name"):
+            make_liberty(host, "/dev/null", Sink(), sensors={"1": bad})
+
+
 def test_a_station_not_in_sensors_keeps_its_number(host):
     fed = Fed(host)
     fed.frames(range(10), stations=(1, 2, 3, 4))
