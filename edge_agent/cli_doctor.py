@@ -9,11 +9,14 @@ touches no device; only `--config` opens one.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import importlib.util
 import os
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,14 +63,29 @@ def v4l2_devices() -> list[dict[str, Any]]:
     return out
 
 
+
+@contextlib.contextmanager
+def _native_stdout_to_stderr() -> Iterator[None]:
+    """depthai's native logger writes its warnings (no USB access, say) to file descriptor 1,
+    where `--json` prints its one document: meanwhile that descriptor is stderr."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
 def oak_devices() -> dict[str, Any]:
     """OAK devices as depthai sees them (about 0.5 s), or why they cannot be listed."""
     if importlib.util.find_spec("depthai") is None:
         return {"available": False, "error": "depthai is not installed", "devices": []}
     try:
-        import depthai as dai
+        with _native_stdout_to_stderr():
+            import depthai as dai
 
-        devices = dai.Device.getAllAvailableDevices()
+            devices = dai.Device.getAllAvailableDevices()
     except Exception as exc:  # noqa: BLE001 - a broken USB stack is a finding, not a crash
         return {"available": False, "error": f"{type(exc).__name__}: {exc}", "devices": []}
     return {"available": True, "error": None, "devices": [

@@ -4,6 +4,8 @@ a configured source, with the exit codes of DESIGN §8."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import types
 
 import pytest
@@ -105,6 +107,21 @@ def test_oak_listing_with_depthai_takes_under_15_s():
     assert time.monotonic() - t0 < 15
     assert oak["available"] is True and isinstance(oak["devices"], list)
 
+
+
+def test_native_output_during_the_oak_listing_goes_to_stderr():
+    """depthai's logger writes to descriptor 1: `doctor --json` printed its warning before the
+    JSON document, which then did not parse."""
+    code = ("import os\nfrom edge_agent.cli_doctor import _native_stdout_to_stderr\n"
+            "with _native_stdout_to_stderr():\n    os.write(1, b'[depthai] [warning] no USB')\n"
+            "print('{}')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == "{}\n" and "[depthai] [warning] no USB" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "doctor", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert "cameras" in json.loads(res.stdout)
 
 class BrokenPlugin:
     @hookimpl
