@@ -21,7 +21,7 @@ import time
 from collections import Counter
 from typing import Any
 
-from edge_agent.clock import ClockFit, Unwrapper, Verdict
+from edge_agent.clock import MAX_DRIFT_PPM, ClockFit, Unwrapper, Verdict
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, DeviceLost, Event, PluginContext, PluginError
 
@@ -89,12 +89,15 @@ class DeviceClock:
 
     def __init__(self, device: SerialDevice, units_per_s: float, window_s: float) -> None:
         self.device = device
+        self.units_per_s = units_per_s
         self.fit = ClockFit(1e9 / units_per_s, window_s=window_s)
         self.unwrapper = Unwrapper(32, self.fit.continuity)
+        self._rate_checked = False
 
     def reset(self) -> None:
         """A new connection may be a restarted device: its counter starts over."""
         self.fit.reset()
+        self._rate_checked = False
 
     def unwrap(self, counter: int, read_ns: int) -> int:
         """The counter unwrapped against the fit's reference; `read` then judges it."""
@@ -104,6 +107,7 @@ class DeviceClock:
         """A counter value and the host time right after it arrived."""
         verdict = self.fit.add(device_t, read_ns)
         self._report(verdict, device_t, read_ns)
+        self._check_rate()
         self.device.ctx.emit_clock_pair(ClockPair(self.device.clock_name, float(device_t),
                                                   read_ns, "read"))
         return verdict
@@ -112,6 +116,7 @@ class DeviceClock:
         """A counter value in the reply to a probe sent at `sent_ns`: a bounded round trip."""
         verdict = self.fit.add_probe(device_t, sent_ns, received_ns)
         self._report(verdict, device_t, received_ns)
+        self._check_rate()
         self.device.ctx.emit_clock_pair(ClockPair(
             self.device.clock_name, float(device_t), (sent_ns + received_ns) // 2, "probe",
             rtt_ns=received_ns - sent_ns))
@@ -125,6 +130,19 @@ class DeviceClock:
         if not self.fit.plausible(device_t, read_ns):
             return read_ns
         return min(self.fit.to_host(device_t), read_ns)
+
+    def _check_rate(self) -> None:
+        """Once the fit is ready: a counter far off its configured rate (a tracker set to
+        another frame rate than `frame_rate_hz` says) was mapped at the wrong rate until then,
+        by seconds; the fault says what the device really counts at."""
+        if self._rate_checked or not self.fit.ready:
+            return
+        self._rate_checked = True
+        if abs(self.fit.drift_ppm) > MAX_DRIFT_PPM:
+            measured = self.units_per_s * (1 + self.fit.drift_ppm * 1e-6)
+            self.device.fault("clock_rate", f"the device counts {measured:.4g} per second, not "
+                                            f"the configured {self.units_per_s:g}; correct the "
+                                            "rate option")
 
     def _report(self, verdict: Verdict, device_t: int, read_ns: int) -> None:
         if verdict == "rejected":

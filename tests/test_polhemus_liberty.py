@@ -256,3 +256,15 @@ def test_a_station_not_in_sensors_keeps_its_number(host):
     fed.frames(range(10), stations=(1, 2, 3, 4))
     assert fed.count() == {"thumb_tip": 10, "index_tip": 10, "wrist": 10, "4": 10}
     assert not {"bad_header", "garbage"} & set(fed.dev.stats)
+
+
+def test_a_tracker_counting_at_another_rate_than_configured_is_a_fault(host):
+    """A Patriot counts 60 frames a second; configured at the Liberty's 240 its samples were
+    stamped seconds early until the fit was ready, and nothing said so."""
+    fed = Fed(host)  # frame_rate_hz = 240
+    fed.rate_hz = 60.0  # what the device really does
+    fed.frames(range(60 * 30))  # the fit is ready after a few device seconds: 4x longer here
+    assert fed.dev.stats.get("clock_rate") == 1
+    fed_right = Fed(host)
+    fed_right.frames(range(240 * 12))
+    assert "clock_rate" not in fed_right.dev.stats
