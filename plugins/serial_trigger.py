@@ -33,6 +33,9 @@ from .serial_common import (DeviceClock, SerialDevice, clock_window_option,
 MAX_LINE = 128
 #: Consecutive unanswered pings after which a box that did answer before counts as lost.
 MAX_UNANSWERED_PINGS = 5
+#: How long the box has to answer the first PING when the port opens: a wrong port or a box
+#: without the firmware would otherwise record a whole session without a GO or an error.
+SETUP_REPLY_S = 2.0
 
 
 class SerialTrigger(SerialDevice):
@@ -49,6 +52,7 @@ class SerialTrigger(SerialDevice):
         self._token = 0
         self._answered = False
         self._unanswered = 0
+        self._carry = bytearray()  # a partial line the setup read, for the loop to finish
 
     # -- public ----------------------------------------------------------------------------
 
@@ -74,8 +78,31 @@ class SerialTrigger(SerialDevice):
         self._answered = False
         self._unanswered = 0
 
+    def _setup(self, ser: Any) -> None:
+        """With probes on, the box must answer a PING before the recording relies on it.
+        Lines it sends meanwhile (a TTL edge, a GO) are handled as the loop would."""
+        self._carry.clear()
+        if not self.ping_interval_s:
+            return
+        self._ping(ser)
+        deadline = time.monotonic() + SETUP_REPLY_S
+        while not self._answered:
+            if time.monotonic() > deadline:
+                raise PluginError(f"no PONG within {SETUP_REPLY_S:g} s: is a trigger box with "
+                                  f"the edge-agent firmware on {self.port}?")
+            data = ser.read(ser.in_waiting or 1)
+            t = time.monotonic_ns()
+            self._carry += data
+            while not self._answered and (end := self._carry.find(b"\n")) >= 0:
+                line = bytes(self._carry[:end])
+                del self._carry[: end + 1]
+                if len(line) > MAX_LINE:
+                    self.fault("overlong_line", line[:40])
+                else:
+                    self._line(line, t)
+
     def _loop(self, ser: Any) -> None:
-        buf = bytearray()
+        buf, self._carry = self._carry, bytearray()
         skipping = False  # inside a line that already overflowed MAX_LINE
         next_ping = time.monotonic()
         while not self._stop.is_set():

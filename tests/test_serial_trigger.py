@@ -170,3 +170,17 @@ def test_a_corrupted_counter_is_a_fault_and_its_event_keeps_its_read_time(host):
     errors = [e.t_ns - (h0 + e.seq * 10_000_000) for e in events if e.seq != 150]
     assert max(abs(e) for e in errors) <= 50_000
     assert dev.stats["implausible_counter"] == 1 and len(sink.pairs) == 299  # all emitted
+
+
+def test_a_port_where_nothing_answers_fails_at_start(host):
+    """A wrong port or a box without the firmware started fine and recorded a whole session
+    without a GO or an error."""
+    from hil_mocks.pty_link import PtyLink
+
+    with PtyLink() as link:
+        dev = make_trigger(host, link.port, Sink(), ping_interval_s=1.0)
+        t0 = time.monotonic()
+        with pytest.raises(PluginError, match=f"{link.port}: no PONG within 2 s"):
+            dev.start()
+        assert time.monotonic() - t0 < 5
+        dev.close()
