@@ -21,6 +21,8 @@ import numpy as np
 
 _AVIF_HASINDEX = 0x10
 _AVIIF_KEYFRAME = 0x10
+#: RIFF sizes are 32-bit: an AVI 1.0 file, its index included, ends before 4 GiB.
+MAX_FILE_BYTES = 2**32 - 1
 
 
 class MjpegAviWriter:
@@ -42,6 +44,10 @@ class MjpegAviWriter:
         if not ok:
             raise OSError(f"{self.path}: JPEG encoding failed")
         size = jpeg.size
+        end = self._f.tell() + 8 + size + size % 2 + 8 + 16 * (len(self._index) + 1)
+        if end > MAX_FILE_BYTES:  # the file as it stands stays a valid AVI of the frames so far
+            raise OSError(f"{self.path}: the video reached the 4 GiB limit of an AVI file at "
+                          f"frame {self.n_frames}; later frames have no video")
         offset = self._f.tell() - self._movi_fourcc_at
         self._f.write(b"00dc" + struct.pack("<I", size))
         self._f.write(jpeg)  # the encoder's buffer as it is, not copied into bytes

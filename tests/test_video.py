@@ -1,5 +1,6 @@
 import shutil
 import struct
+import time
 
 import cv2
 import pytest
@@ -109,3 +110,37 @@ def test_video_sink_reports_a_size_change_without_blocking(tmp_path):
     sink.write(frames(1)[0], 2, 2)
     sink.close()
     assert "frame is 10x10" in sink.error
+
+
+def test_an_avi_stops_cleanly_at_its_4_gib_limit(tmp_path, monkeypatch):
+    """struct.error escaped past 4 GiB, killed the video thread silently and left no index."""
+    from edge_agent import avi
+
+    one = len(cv2.imencode(".jpg", frames(1)[0], [cv2.IMWRITE_JPEG_QUALITY, 90])[1])
+    monkeypatch.setattr(avi, "MAX_FILE_BYTES", 4096 + 6 * (one + 40))  # room for a few frames
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
+    for i, f in enumerate(frames(20)):
+        sink.write(f, i, i)
+    sink.close()
+    assert "4 GiB limit of an AVI file" in sink.error
+    stored, _ = read_all(tmp_path / "t.avi")
+    assert 0 < len(stored) < 20
+    assert (tmp_path / "t.avi").stat().st_size <= avi.MAX_FILE_BYTES
+
+
+def test_a_lagging_encoder_still_syncs_the_header_and_timestamps(tmp_path, monkeypatch):
+    """Synced only when the queue ran empty, a slower encoder left a killed process with a
+    0-frame header and an empty timestamps file."""
+    from edge_agent import video
+
+    monkeypatch.setattr(video, "SYNC_INTERVAL_S", 0.05)
+    real_write = MjpegAviWriter.write
+    monkeypatch.setattr(MjpegAviWriter, "write",
+                        lambda self, image: (time.sleep(0.02), real_write(self, image)))
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
+    for i, f in enumerate(frames(40)):
+        sink.write(f, i, i)  # queued at once: the queue is empty only at the very end
+    time.sleep(0.4)
+    assert len((tmp_path / "t.csv").read_text().splitlines()) > 5
+    assert header_claims(tmp_path / "t.avi")[0]["avih_frames"] > 5
+    sink.close()
