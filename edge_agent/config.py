@@ -59,8 +59,12 @@ class Config:
     raw: dict[str, Any] = field(default_factory=dict)
 
     def snapshot(self) -> dict[str, Any]:
-        """The config as stored with each session: the parsed TOML, paths resolved."""
-        return {**self.raw, "store": {"path": str(self.store_path)}}
+        """The config as stored with each session: the parsed TOML, the store path resolved,
+        and where the file was (`config_source`), which plugins' relative paths (a
+        calibration, a video) are relative to."""
+        return {**self.raw, "store": {"path": str(self.store_path)},
+                "config_source": {"file": str(self.path.resolve()) if self.path else None,
+                                  "dir": str(self.base_dir.resolve())}}
 
 
 _TABLES = {"store", "source", "detector", "estimator", "kinematics", "session", "kiosk",

@@ -138,3 +138,14 @@ def test_numbers_at_the_ends_of_their_ranges_are_accepted(tmp_path, host):
         "[kinematics]\nfilter_order = 1\nmax_gap_s = 0\nonset_hold_s = 0\nwrist_cutoff_hz = 500\n"
     cfg = config_mod.load(write(tmp_path, text), host)
     assert (cfg.session.pre_roll_s, cfg.kinematics.filter_order, cfg.kinematics.max_gap_s) == (0, 1, 0)
+
+
+def test_the_stored_snapshot_says_where_relative_paths_were_relative_to(tmp_path, host):
+    """A session's config kept `calibration = "camera.json"` and nothing named its folder."""
+    etc = tmp_path / "etc"
+    etc.mkdir()
+    cfg = config_mod.load(write(etc, BASE), host)
+    snap = cfg.snapshot()
+    assert snap["config_source"] == {"file": str((etc / "agent.toml").resolve()),
+                                     "dir": str(etc.resolve())}
+    assert snap["store"]["path"] == str(cfg.store_path)
