@@ -159,9 +159,21 @@ def _add_commands(group: click.Group) -> None:
 def main(argv: list[str] | None = None) -> None:
     try:
         _add_commands(cli)
-        cli.main(args=argv, prog_name="edge-agent", standalone_mode=True)
+        code = cli.main(args=argv, prog_name="edge-agent", standalone_mode=False)
+    except click.UsageError as exc:
+        # click's own form is four lines (usage, hint, blank, error); DESIGN §8 wants one
+        see = f" (see '{exc.ctx.command_path} --help')" if exc.ctx is not None else ""
+        click.echo(f"edge-agent: error: {exc.format_message()}{see}", err=True)
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:  # UsageFailure and RuntimeFailure: already one line
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.Abort:  # Ctrl-C at a prompt
+        click.echo("edge-agent: aborted", err=True)
+        sys.exit(1)
     # a config error outside a command's own handling (2), or a broken plugin under
     # EDGE_AGENT_STRICT_PLUGINS=1 (1)
     except (ConfigError, StrictPluginError) as exc:
         click.echo(f"edge-agent: error: {exc}", err=True)
         sys.exit(2 if isinstance(exc, ConfigError) else 1)
+    sys.exit(code if isinstance(code, int) else 0)

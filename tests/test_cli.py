@@ -289,3 +289,17 @@ def test_a_failing_disk_is_a_runtime_failure_not_a_bad_database(recorded_db, mon
     monkeypatch.undo()
     res = CliRunner().invoke(cli, ["sessions", "--db", str(foreign_db)])
     assert res.exit_code == 2 and "not an edge-agent database" in res.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["export", "--db", "x.db"], "Missing option '--session'. (see 'edge-agent export --help')"),
+    (["sessions", "--db"], "Option '--db' requires an argument."),
+    (["nope"], "No such command 'nope'."),
+])
+def test_usage_errors_are_one_line_and_exit_2(args, message):
+    """click printed four lines (usage, hint, blank line, error)."""
+    res = subprocess.run([sys.executable, "-m", "edge_agent", *args], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("edge-agent: error: ") and message in lines[0]
