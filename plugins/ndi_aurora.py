@@ -51,6 +51,8 @@ RESET_TIMEOUT_S = 7.0
 MAX_REPLY_BODY = 4096
 #: Polls in a row without a usable reply after which the unit counts as gone.
 MAX_SILENT_POLLS = 10
+#: Beyond its wire time, how long a BX body may lag its header (USB latency timers are 1-16 ms).
+BODY_MARGIN_S = 0.05
 
 
 def crc16(data: bytes, crc: int = 0) -> int:
@@ -281,11 +283,17 @@ class NdiAurora(SerialDevice):
             if dither_s:
                 self._stop.wait(self._rng.uniform(0.0, dither_s))
 
-    def _read_exact(self, ser: Any, n: int) -> bytes:
-        deadline = time.monotonic() + self.reply_timeout_s + self._wire_ns(ser, n) / 1e9
+    def _read_exact(self, ser: Any, n: int, timeout_s: float | None = None) -> bytes:
+        """`n` bytes, or what came within the timeout (default `reply_timeout_s`) plus their
+        wire time. A read is made after waking however late, so bytes already buffered are
+        never left behind by a descheduled thread."""
+        timeout_s = self.reply_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s + self._wire_ns(ser, n) / 1e9
         buf = bytearray()
-        while len(buf) < n and time.monotonic() < deadline:
+        while len(buf) < n:
             buf += ser.read(n - len(buf))
+            if time.monotonic() >= deadline:
+                break
         return bytes(buf)
 
     def _resync(self, ser: Any) -> None:
@@ -324,7 +332,9 @@ class NdiAurora(SerialDevice):
             self.fault("crc_error", "BX header")
             self._resync(ser)
             return False
-        rest = self._read_exact(ser, length + 2)
+        # The body follows the header at wire speed: waiting the whole reply timeout for a
+        # byte lost on the wire would cost a second of frames (BX returns only the newest)
+        rest = self._read_exact(ser, length + 2, BODY_MARGIN_S)
         t_read = time.monotonic_ns()
         if len(rest) < length + 2:
             self.fault("truncated_reply", f"{len(rest)} of {length + 2} bytes")

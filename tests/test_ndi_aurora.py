@@ -195,3 +195,30 @@ def test_unplug_gives_one_error_and_tracking_resumes(host):
 def test_bad_baudrate_is_a_clear_error(host):
     with pytest.raises(PluginError, match="baudrate 12345"):
         make_aurora(host, "/dev/null", Sink(), baudrate=12345)
+
+
+def test_a_byte_lost_from_one_reply_costs_a_few_frames_not_a_second(host):
+    """After a valid header the body was awaited for the whole reply timeout (1 s): BX returns
+    only the newest frame, so 43 frames were lost to one dropped byte."""
+    sink = Sink()
+    with Aurora(tools=tuple(SENSORS)) as emu:
+        queue_reply = emu._queue_reply
+        state = {"drop": False}
+
+        def lose_a_byte(at_ns, payload, **kwargs):
+            if state["drop"] and payload[:2] == b"\xc4\xa5":  # a BX reply
+                payload, state["drop"] = payload[:40] + payload[41:], False
+            return queue_reply(at_ns, payload, **kwargs)
+
+        emu._queue_reply = lose_a_byte
+        dev = make_aurora(host, emu.port, sink)
+        dev.start()
+        try:
+            time.sleep(1.5)
+            state["drop"] = True
+            time.sleep(2.0)
+        finally:
+            dev.close()
+    assert dev.stats.get("truncated_reply", 0) + dev.stats.get("crc_error", 0) >= 1
+    frames = sorted({s.frame for s in sink.samples})
+    assert max(b - a for a, b in zip(frames, frames[1:])) <= 8  # 40 Hz: at most 0.2 s lost
