@@ -336,6 +336,11 @@ class ClockFit:
         # The newest bin has only just started: its minimum is not a minimum yet.
         bins = list(self._bins)[:-1]
         if len(bins) < self.min_bins:
+            if self._ready:
+                # A pause longer than the window emptied it: until new bins can be fitted, the
+                # last fit (its slope carries the drift) maps better than the nominal rate
+                # from a minimum taken long ago
+                return
             self._ready = False
             self._slope = self.nominal
             self._offset = self._min_residual or 0.0

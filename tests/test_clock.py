@@ -245,3 +245,19 @@ def test_a_reference_read_late_is_replaced_at_the_cost_of_one_value():
     assert fit.n_restarts == 0
     dev, _, true = pairs[-1]
     assert abs(fit.to_host(dev) - true) <= 50_000
+
+
+def test_a_pause_longer_than_the_window_keeps_the_last_fit():
+    """The window emptied after 400 s without a pair: the map fell back to the nominal rate
+    and a minimum from before the pause, and mapped times came out 58 ms early."""
+    drift = -80e-6
+    fit = ClockFit(1000.0, window_s=300.0)
+    true = lambda i_us: H0 + int(i_us * 1000 / (1 + drift))  # host ns at device µs
+    device = [k * 3_000_000 for k in range(40)]  # a line every 3 s for two minutes
+    device += [device[-1] + 400_000_000 + k * 3_000_000 for k in range(1, 5)]  # after 400 s
+    errors = []
+    for i, d in enumerate(device):
+        fit.add(d, true(d) + 50_000)
+        if i >= 40:
+            errors.append(abs(fit.to_host(d) - true(d)) / 1e6)
+    assert max(errors) < 1.0, errors  # ms
