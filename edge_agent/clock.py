@@ -83,8 +83,9 @@ class Continuity:
     by a little (the reference's own latency and the clock's rate error). A value outside that
     carries a corrupted counter: it is rejected and the reference stays, so it misplaces only
     itself. A value read late but within `MAX_LATE_S` is accepted (its time comes from the
-    fit, not from its read) and does not become the reference; a value read fresh or early
-    does.
+    fit, not from its read) and does not become the reference, and the fit keeps it out of its
+    bins (`read_late`): a bin of a stall's backlog alone has a minimum late by the stall. A
+    value read fresh or early becomes the reference.
 
     A value read early, but by less than `MAX_EARLY_S`, is rejected unless the next value agrees
     with it: then the reference had been read late, and the agreeing value replaces it. So a
@@ -95,9 +96,9 @@ class Continuity:
     Then the values keep disagreeing with it, and they replace it ("restarted"): rejected
     values that agree with each other once they outnumber the values accepted since the
     reference was set, or have gone on for `RESTART_S`; values that are all read late, with
-    none read fresh among them, on the same terms against the values read fresh. A stall's
-    backlog is read in a burst spanning almost no host time, so once a few seconds have been
-    read fresh it restarts nothing.
+    none read fresh among them, once they outnumber the values read fresh over `FRESH_S` of
+    host time or more, or have gone on for `RESTART_S`. A stall's backlog is read in a burst
+    spanning almost no host time, so it restarts nothing, however early in a connection.
     """
 
     def __init__(self, ns_per_unit: float) -> None:
@@ -113,6 +114,9 @@ class Continuity:
         self._n_late = 0  # read late since the last one read fresh
         self._n_run = 0
         self._early: Pair | None = None  # a value read too early to trust alone
+        #: the last accepted value was read late (a stall's backlog, a latency spike): its
+        #: read time says nothing about the clock, so the fit keeps it out of its bins
+        self.read_late = False
 
     def _early_ns(self, device: float, host_ns: int, ref: Pair) -> tuple[float, float]:
         """How much earlier than `ref` predicts the pair was read, and the drift allowance."""
@@ -147,15 +151,19 @@ class Continuity:
             else:
                 self._early = None
             self._n_accepted += 1
-            if early_ns >= -fresh_ns:
+            self.read_late = early_ns < -fresh_ns
+            if not self.read_late:
                 self.reference, self._late_since_ns, self._n_late = (device, host_ns), None, 0
                 self._n_fresh += 1
                 return "accepted"
             if self._late_since_ns is None:
                 self._late_since_ns = host_ns
             self._n_late += 1
-            if (self._n_late > self._n_fresh
-                    or host_ns - self._late_since_ns >= RESTART_S * 1e9):
+            # Values read late over a stretch of host time say the reference is wrong; a
+            # stall's backlog, however many values, is read in a burst spanning almost none
+            late_for_ns = host_ns - self._late_since_ns
+            if ((self._n_late > self._n_fresh and late_for_ns >= FRESH_S * 1e9)
+                    or late_for_ns >= RESTART_S * 1e9):
                 return self._restart(device, host_ns, accepted=1)
             return "accepted"
         if self.run is None or not self.plausible(device, host_ns, self.run):
@@ -271,6 +279,9 @@ class ClockFit:
         if verdict == "restarted":
             self.n_restarts += 1
             self._forget()
+        if verdict == "accepted" and self.continuity.read_late and self._d0 is not None:
+            # a bin of backlog alone would have a minimum late by the stall and bend the fit
+            return verdict
         self._insert(device, host_ns)
         return verdict
 

@@ -190,8 +190,11 @@ def test_a_corrupted_first_value_is_outvoted():
     verdicts = [fit.add(d, r) for d, r, _ in pairs[1:]]
     dev, _, true = pairs[-1]
     assert abs(fit.to_host(dev) - true) <= 50_000 and fit.ready
-    # the good values are read 3 s late against it: accepted, and two outvote one
-    assert verdicts[:2] == ["accepted", "restarted"] and set(verdicts[2:]) == {"accepted"}
+    # the good values are read 3 s late against it: accepted, and once they have outnumbered
+    # it over 50 ms of host time (not in one burst, as a stall's backlog comes) they replace it
+    first = verdicts.index("restarted")
+    assert 1 <= first <= 6 and verdicts.count("restarted") == 1
+    assert set(verdicts) - {"restarted"} == {"accepted"}
 
 
 def test_stale_reads_after_a_stall_do_not_restart_an_established_fit():
@@ -261,3 +264,23 @@ def test_a_pause_longer_than_the_window_keeps_the_last_fit():
         if i >= 40:
             errors.append(abs(fit.to_host(d) - true(d)) / 1e6)
     assert max(errors) < 1.0, errors  # ms
+
+
+@pytest.mark.parametrize("stall_at_s, stall_s", [(0.3, 3.0), (5.0, 4.0)])
+def test_a_stall_early_in_a_connection_bends_neither_the_fit_nor_the_reference(stall_at_s,
+                                                                               stall_s):
+    """The backlog's bins, late by up to the stall, were half the fit's bins early on: the
+    slope followed them and events came out seconds off (or a late value became the
+    reference, and fresh ones 0.9 s early)."""
+    fit = ClockFit(1000.0)
+    drift = 60e-6
+    t_s, worst_ms, verdicts = 0.0, 0.0, []
+    while t_s < stall_at_s + stall_s + 20:
+        stalled = stall_at_s <= t_s < stall_at_s + stall_s
+        read_s = stall_at_s + stall_s + 1e-4 if stalled else t_s + 5e-4
+        device = 1_000_000 + t_s * 1e6 * (1 + drift)
+        verdicts.append(fit.add(device, H0 + int(read_s * 1e9)))
+        if t_s > stall_at_s + stall_s + 1:
+            worst_ms = max(worst_ms, abs(fit.to_host(device) - (H0 + t_s * 1e9)) / 1e6)
+        t_s += 0.001
+    assert "restarted" not in verdicts and worst_ms < 2.0, worst_ms
