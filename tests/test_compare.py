@@ -36,6 +36,12 @@ def write_cam(path, aperture_bias_mm=0.0, noise_mm=0.0, seed=0):
     write_trajectory(path, rows, KinematicsParams())
 
 
+
+def run_compare(tmp_path, *args, out="r.json"):
+    """`compare` on the cam.csv and em.csv in `tmp_path`, into `out` there."""
+    return CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
+                                    tmp_path / "em.csv", "--out", tmp_path / out, *args])
+
 def test_offset_is_found_and_agreement_is_tight(tmp_path):
     write_em(tmp_path / "em.csv", offset_s=0.120)
     write_cam(tmp_path / "cam.csv", noise_mm=0.3)
@@ -91,8 +97,7 @@ def test_non_finite_numbers_are_named_not_dropped(tmp_path, which, line, message
     else:
         lines[5] = line
     path.write_text("\n".join(lines) + "\n")
-    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
-                                   tmp_path / "em.csv", "--out", tmp_path / "r.json"])
+    res = run_compare(tmp_path)
     assert res.exit_code == 2 and message in res.output, res.output
 
 
@@ -104,18 +109,15 @@ def test_non_finite_numbers_are_named_not_dropped(tmp_path, which, line, message
 def test_an_offset_that_compares_nothing_is_bad_usage(tmp_path, offset, message):
     write_cam(tmp_path / "cam.csv")
     write_em(tmp_path / "em.csv", 0.0)
-    out = tmp_path / "r.json"
-    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
-                                   tmp_path / "em.csv", "--out", out, "--offset-s", offset])
+    res = run_compare(tmp_path, "--offset-s", offset)
     assert res.exit_code == 2 and message in res.output, res.output
-    assert not out.exists()
+    assert not (tmp_path / "r.json").exists()
 
 
 def test_an_offset_beyond_the_search_is_not_reported_as_found(tmp_path):
     write_cam(tmp_path / "cam.csv")
     write_em(tmp_path / "em.csv", offset_s=0.8)
-    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
-                                   tmp_path / "em.csv", "--out", tmp_path / "r.json"])
+    res = run_compare(tmp_path)
     assert res.exit_code == 2 and "edge of the ±0.5 s search" in res.output, res.output
     assert "--offset-s" in res.output
 
@@ -129,8 +131,7 @@ def test_an_output_that_cannot_be_written_or_is_an_input_is_refused(tmp_path, ou
     write_cam(tmp_path / "cam.csv")
     write_em(tmp_path / "em.csv", 0.0)
     em_before = (tmp_path / "em.csv").read_bytes()
-    res = CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
-                                   tmp_path / "em.csv", "--out", tmp_path / out])
+    res = run_compare(tmp_path, out=out)
     assert res.exit_code == 2 and message in res.output, res.output
     assert (tmp_path / "em.csv").read_bytes() == em_before
 

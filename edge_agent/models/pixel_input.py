@@ -28,15 +28,7 @@ def fold_pixel_input(model, *, input_name: str, scale: float, reverse_channels: 
         raise ValueError(f"no node reads the input {input_name!r}")
     initialisers = {i.name: i for i in graph.initializer}
     for node in consumers:
-        if node.op_type != "Conv" or list(node.input).index(input_name) != 0:
-            raise ValueError(f"input {input_name!r} feeds {node.op_type} {node.name!r}; only "
-                             "convolutions reading it directly can take the fold")
-        weight_name = node.input[1]
-        if weight_name not in initialisers:
-            raise ValueError(f"Conv {node.name!r} has computed weights; cannot fold into them")
-        if sum(weight_name in n.input for n in graph.node) > 1:
-            raise ValueError(f"Conv {node.name!r} shares its weights; folding would change "
-                             "the other user")
+        weight_name = _own_conv_weights(node, graph, initialisers, input_name, "take the fold")
         if _group(node) != 1:
             raise ValueError(f"Conv {node.name!r} is grouped; channels cannot be reordered")
         weight = numpy_helper.to_array(initialisers[weight_name])
@@ -46,6 +38,22 @@ def fold_pixel_input(model, *, input_name: str, scale: float, reverse_channels: 
         initialisers[weight_name].CopyFrom(numpy_helper.from_array(folded, weight_name))
     return model
 
+
+
+def _own_conv_weights(node, graph, initialisers: dict, input_name: str, doing: str) -> str:
+    """The weights' name of `node`, a Conv reading `input_name` first whose weights are
+    constants of its own: only those can be rewritten for a new input without touching
+    anything else."""
+    if node.op_type != "Conv" or list(node.input).index(input_name) != 0:
+        raise ValueError(f"input {input_name!r} feeds {node.op_type} {node.name!r}; only "
+                         f"convolutions reading it directly can {doing}")
+    weight_name = node.input[1]
+    if weight_name not in initialisers:
+        raise ValueError(f"Conv {node.name!r} has computed weights; cannot rewrite them")
+    if sum(weight_name in n.input for n in graph.node) > 1:
+        raise ValueError(f"Conv {node.name!r} shares its weights; rewriting them would change "
+                         "the other user")
+    return weight_name
 
 def _group(node) -> int:
     for attribute in node.attribute:
@@ -99,15 +107,7 @@ def _widen(node, graph, initialisers: dict, channels: int, input_name: str) -> N
     """Turn `node`, a Conv over `channels` planes, into the same Conv over interleaved rows."""
     from onnx import helper, numpy_helper
 
-    if node.op_type != "Conv" or list(node.input).index(input_name) != 0:
-        raise ValueError(f"input {input_name!r} feeds {node.op_type} {node.name!r}; only "
-                         "convolutions reading it directly can read image bytes")
-    weight_name = node.input[1]
-    if weight_name not in initialisers:
-        raise ValueError(f"Conv {node.name!r} has computed weights; cannot interleave them")
-    if sum(weight_name in n.input for n in graph.node) > 1:
-        raise ValueError(f"Conv {node.name!r} shares its weights; interleaving would change "
-                         "the other user")
+    weight_name = _own_conv_weights(node, graph, initialisers, input_name, "read image bytes")
     attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
     if attrs.get("group", 1) != 1 or any(d != 1 for d in attrs.get("dilations", [1, 1])):
         raise ValueError(f"Conv {node.name!r} is grouped or dilated; its channels cannot be "
