@@ -47,7 +47,6 @@ def fail_runtime(message: str) -> NoReturn:
     raise RuntimeFailure(message)
 
 
-
 def check_output(path: Path, *, inputs: Iterable[Path | None] = (), directory: bool | None = False,
                  make_parents: bool = False) -> None:
     """Refuse, before any work, an output that cannot be written or that is one of the
@@ -85,8 +84,9 @@ def check_outputs_differ(*paths: Path | None) -> None:
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return a.resolve() == b.resolve() or os.path.samefile(a, b)
-    except OSError:  # one of them does not exist (yet): only the resolved paths can tell
+    except OSError:  # one does not exist (yet), and their resolved paths differ
         return False
+
 
 _host: PluginHost | None = None
 
