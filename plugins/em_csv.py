@@ -76,7 +76,9 @@ class EmCsv:
         self._rename = sensor_map(options["sensors"], self.source)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.rows: list[_Row] = []
+        # read when configured: a file that is missing or malformed is bad input (exit 2),
+        # not a device failing to start
+        self.rows: list[_Row] = self.load()
 
     @property
     def stats(self) -> dict[str, int]:
@@ -204,7 +206,6 @@ class EmCsv:
     def start(self) -> None:
         if self._thread is not None:
             return
-        self.rows = self.load()
         start_ns = time.monotonic_ns() + int(self.options["offset_s"] * 1e9)
         t_first = self.rows[0].t_s
         self.ctx.emit_clock_pair(ClockPair(self.source, t_first, start_ns, "anchor"))

@@ -105,9 +105,8 @@ def test_structural_problems_are_clear_errors(host, tmp_path, options, message):
 def test_missing_file_names_the_path(host, tmp_path):
     sink = Sink()
     sink.ctx.config_dir = tmp_path
-    dev = host.get("tracker", "em-csv").create({"path": "gone.csv"}, sink.ctx)
     with pytest.raises(PluginError, match="gone.csv: cannot read"):
-        dev.start()
+        host.get("tracker", "em-csv").create({"path": "gone.csv"}, sink.ctx)
 
 
 def test_a_long_export_listing_one_sensor_after_another_is_replayed_whole(host, tmp_path):
@@ -128,13 +127,33 @@ def test_a_long_export_listing_one_sensor_after_another_is_replayed_whole(host, 
 def test_a_stray_quote_is_a_clear_error_naming_the_line(host, tmp_path):
     rows = [f"{i / 100:.2f},wrist,1,2,3,1,0,0,0" for i in range(6000)]  # > the 128 kB field limit
     rows[5] = '0.05,wrist,"1.5,2,3,1,0,0,0'
-    dev = make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
-               + "\n".join(rows) + "\n")
     with pytest.raises(PluginError, match=r"em.csv: line \d+: field larger than field limit"):
-        dev.start()
+        make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm,qw,qx,qy,qz\n"
+             + "\n".join(rows) + "\n")
 
 
 def test_sensor_names_must_be_keypoints(host, tmp_path):
     with pytest.raises(PluginError, match=r"sensors 'Sensor 1' = 'thumbtip' is not a keypoint"):
         make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm\n0,a,1,2,3\n",
              sensors={"Sensor 1": "thumbtip"})
+
+
+def test_a_file_error_is_bad_config_for_record(tmp_path):
+    """A missing column was found at start(), which every device start failure maps to
+    exit 1 (a runtime failure the unit retries forever)."""
+    import json
+    import subprocess
+    import sys
+
+    (tmp_path / "em.csv").write_text("time,sensor,x,y,z\n0,wrist,1,2,3\n")
+    (tmp_path / "cam.json").write_text(json.dumps({
+        "image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
+        "dist": [0, 0, 0, 0, 0]}))
+    (tmp_path / "agent.toml").write_text(
+        '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
+        '[[tracker]]\nplugin = "em-csv"\npath = "em.csv"\n')
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config",
+                          str(tmp_path / "agent.toml")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert "no column 't_s'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
