@@ -202,11 +202,11 @@ class Store:
         has started since) has the counts of its stored frames, not the row's empty ones."""
         rows = self._rows(
             "select * from trials where session_id = ? order by idx", [session_id])
+        so_far = "select " + ", ".join(f"({query.format(trial='?')}) as {column}"
+                                       for column, query in _SO_FAR.items())
         for row in rows:
             if row["status"] == "recording":
-                for column, query in _SO_FAR.items():
-                    row[column] = self.db.execute(query.format(trial="?"),
-                                                  [row["id"]]).fetchone()[0]
+                row.update(self._rows(so_far, [row["id"]] * len(_SO_FAR))[0])
         return rows
 
     def events(self, trial_id: int) -> list[dict[str, Any]]:
