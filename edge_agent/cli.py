@@ -6,11 +6,12 @@ stderr that names what is wrong. Commands that emit data take `--json`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -45,6 +46,21 @@ def fail_usage(message: str) -> NoReturn:
 
 def fail_runtime(message: str) -> NoReturn:
     raise RuntimeFailure(message)
+
+
+@contextlib.contextmanager
+def store_errors() -> Iterator[None]:
+    """The store's errors as the CLI's: a file that is no edge-agent database, or a corrupt
+    one, is bad input (exit 2); a disk that is full, read-only or failing is a runtime
+    failure (exit 1), which the service retries."""
+    from .store import BadDatabase, StoreError
+
+    try:
+        yield
+    except BadDatabase as exc:
+        fail_usage(str(exc))
+    except StoreError as exc:
+        fail_runtime(str(exc))
 
 
 def check_output(path: Path, *, inputs: Iterable[Path | None] = (), directory: bool | None = False,

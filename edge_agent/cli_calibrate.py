@@ -13,7 +13,7 @@ from typing import Any
 import click
 
 from .calibration import laser as laser_mod
-from .cli import check_output, cli, emit_json, fail_runtime, fail_usage, get_host
+from .cli import check_output, cli, emit_json, fail_runtime, fail_usage, get_host, store_errors
 
 
 @cli.group()
@@ -58,16 +58,11 @@ def write_json(path: Path, doc: Any) -> None:
 def check_store(db: Path | None) -> None:
     """Before the calibration runs: a --db naming another application's file is bad input,
     and saying so after minutes of work would be late."""
-    from .store import BadDatabase, StoreError, refuse_foreign
+    from .store import refuse_foreign
 
-    if db is None:
-        return
-    try:
-        refuse_foreign(db, create=True)
-    except BadDatabase as exc:
-        fail_usage(str(exc))
-    except StoreError as exc:
-        fail_runtime(str(exc))
+    if db is not None:
+        with store_errors():
+            refuse_foreign(db, create=True)
 
 
 def store_calibration(db: Path, kind: str, data: dict[str, Any], name: str) -> int:

@@ -16,12 +16,12 @@ import numpy as np
 from . import config as config_mod
 from . import kinematics as kin
 from .cli import (apply_config_log_level, check_output, check_outputs_differ, cli, emit_json,
-                  fail_runtime, fail_usage, get_host)
+                  fail_runtime, fail_usage, get_host, store_errors)
 from .config import Config, ConfigError
 from .export import session_export
 from .plugins import PluginHost, PluginUnavailable
 from .recorder import Recorder, RecorderError, TrialResult
-from .store import BadDatabase, Store, StoreError, refuse_foreign
+from .store import Store
 from .systemd import Notifier
 from .types import CLINICAL_POINTS, PluginContext, PluginError, SourceEnded, canonical_name
 
@@ -57,10 +57,11 @@ def run_recorder(config: Config, host: PluginHost, *, on_ready: Callable[[], Non
     for sig, handler in handlers.items():
         previous[sig] = signal.signal(sig, handler)
     try:
-        return recorder.run()
+        with store_errors():  # a foreign or corrupt store path is bad config, before any device
+            return recorder.run()
     except (PluginError, PluginUnavailable) as exc:
         (fail_runtime if ready.is_set() else fail_usage)(str(exc))
-    except (RecorderError, StoreError) as exc:
+    except RecorderError as exc:
         fail_runtime(str(exc))
     except OSError as exc:
         fail_runtime(f"{exc}")
@@ -75,12 +76,6 @@ def run_recorder(config: Config, host: PluginHost, *, on_ready: Callable[[], Non
 def record(config_path: Path) -> None:
     """Headless recording as configured. SIGTERM ends the current trial cleanly; SIGUSR1 cues GO."""
     cfg = _load_config(config_path)
-    try:  # a store path naming another application's (or a corrupt) file is bad config
-        refuse_foreign(cfg.store_path, create=True)
-    except BadDatabase as exc:
-        fail_usage(str(exc))
-    except StoreError as exc:  # a disk that is full or failing: the service tries again
-        fail_runtime(str(exc))
     systemd = Notifier()
     try:
         results = run_recorder(cfg, get_host(), on_ready=systemd.ready, on_tick=systemd.heartbeat)
@@ -120,10 +115,11 @@ def demo(workdir: Path, trials: int, detector: str, as_json: bool) -> None:
 
     check_output(workdir, directory=True, make_parents=True)
     try:
-        report = run_demo(workdir, get_host(), trials=trials, detector=detector)
+        with store_errors():
+            report = run_demo(workdir, get_host(), trials=trials, detector=detector)
     except (ConfigError, PluginUnavailable) as exc:  # an unknown or unprovisioned detector
         fail_usage(str(exc))
-    except (RecorderError, StoreError, PluginError) as exc:
+    except (RecorderError, PluginError) as exc:
         fail_runtime(str(exc))
     missing = trials - len(report["results"])
     if as_json:
@@ -263,13 +259,8 @@ def _reading(db: Path) -> Iterator[Store]:
     """The store of a read-only command. A database that is not ours or corrupt is bad input
     (exit 2) whether it shows at the open or in a query (a corrupt page); a disk that is
     full, read-only or failing is a runtime failure (exit 1)."""
-    try:
-        with Store(db, create=False) as store:
-            yield store
-    except BadDatabase as exc:
-        fail_usage(str(exc))
-    except StoreError as exc:
-        fail_runtime(str(exc))
+    with store_errors(), Store(db, create=False) as store:
+        yield store
 
 
 @cli.command()

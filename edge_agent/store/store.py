@@ -246,12 +246,13 @@ class Writer:
         self.flush_interval_s = flush_interval_s
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.error: str | None = None
+        self._open_error: StoreError | None = None  # as raised, so its kind survives
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="store-writer", daemon=True)
         self._thread.start()
         self._ready.wait()
-        if self.error:
-            raise StoreError(self.error)
+        if self._open_error is not None:
+            raise self._open_error
 
     # -- queueing ------------------------------------------------------------------------
 
@@ -297,8 +298,9 @@ class Writer:
         try:
             self._db = open_database(self.path, create=True)
         except Exception as exc:  # noqa: BLE001 - the opener waits on _ready and must hear why
-            self.error = (str(exc) if isinstance(exc, StoreError)
-                          else f"{self.path}: cannot open database: {exc}")
+            self._open_error = (exc if isinstance(exc, StoreError)
+                                else StoreError(f"{self.path}: cannot open database: {exc}"))
+            self.error = str(self._open_error)
             self._ready.set()
             return
         self._ready.set()
