@@ -220,12 +220,14 @@ def chessboard(images_glob: str | None, pattern: str, square_mm: float, out: Pat
         fail_usage(str(exc))
     if (images_glob is None) == (source_name is None and config_path is None):
         fail_usage("give either --images GLOB or --source NAME / --config FILE")
-    check_output(out, inputs=[table_image, config_path, db, *_image_files(images_glob)],
-                 make_parents=True)
+    images = _image_files(images_glob)
+    check_output(out, inputs=[table_image, config_path, db, *images], make_parents=True)
     check_store(db)
     detector = board_mod.Detector(spec)
     if images_glob is not None:
-        views, rejected, size = _views_from_images(images_glob, spec, detector, max_blur_px)
+        if not images:
+            fail_usage(f"--images {images_glob!r}: no files match")
+        views, rejected, size = _views_from_images(images, spec, detector, max_blur_px)
     else:
         views, rejected, size = _views_from_source(source_name, config_path, spec, detector,
                                                    max_blur_px, target_views, min_coverage,
@@ -268,14 +270,12 @@ def _image_files(images_glob: str | None) -> list[Path]:
     return [Path(f) for f in files if os.path.isfile(f)]
 
 
-def _views_from_images(images_glob: str, spec, detector, max_blur_px: float):
+def _views_from_images(images: list[Path], spec, detector, max_blur_px: float):
     import cv2
 
     from .calibration import board as board_mod
 
-    files = [str(f) for f in _image_files(images_glob)]
-    if not files:
-        fail_usage(f"--images {images_glob!r}: no files match")
+    files = [str(f) for f in images]
     views, rejected, size = [], [], None
     for f in files:
         img = cv2.imread(f, cv2.IMREAD_GRAYSCALE)

@@ -147,7 +147,6 @@ class Recorder:
         self._frames: collections.deque[BufferedFrame] = collections.deque()
         self._samples: collections.deque[TrackerSample] = collections.deque()
         self._late_samples = 0
-        self._failure: str | None = None  # why the recording stopped, when it failed
         self._last_finished: TrialRecord | None = None
         self._next_go: Event | None = None
         self._stop_t_ns = 0
@@ -189,6 +188,7 @@ class Recorder:
         except RecorderError:
             self.writer.close()
             raise
+        failure: str | None = None  # why the recording stopped, when it failed
         try:
             self.writer.run(st.mark_unfinished_incomplete)
             ctx = self._context()
@@ -209,19 +209,16 @@ class Recorder:
                 return self.results
             self.session, self.video_dir = self.writer.run(
                 lambda db: self._open_session(db, plugins))
-            info = source_health.report(self.source, "info")
-            if info is not None:
-                self.writer.run(lambda db: st.set_source_info(db, self.session.id, info))
             import scipy.signal  # noqa: F401 - the metrics' filter, loaded before a trial ends
             self.host.call_each("session_started", session=self.session, config=cfg.snapshot())
             self._on_ready()
             self._loop()
         except Exception as exc:
-            self._failure = str(exc)
+            failure = str(exc)
             raise
         finally:
             try:
-                self._shutdown()
+                self._shutdown(failure)
             finally:
                 lock.close()
         return self.results
@@ -246,11 +243,15 @@ class Recorder:
 
     def _open_session(self, db: sqlite_utils.Database,
                       plugins: list[dict[str, str]]) -> tuple[SessionInfo, Path]:
-        """The session row and its video folder, together: a folder that cannot be made
-        undoes the row (the store's call rolls back), so no session exists without one."""
+        """The session row, with what the source negotiated, and its video folder, together in
+        one commit: a folder that cannot be made undoes the row (the store's call rolls back),
+        so no session exists without one."""
         cfg = self.config
         session = st.create_session(db, subject=cfg.session.subject, config=cfg.snapshot(),
                                     plugins=plugins, workdir=self.workdir)
+        info = source_health.report(self.source, "info")
+        if info is not None:
+            st.set_source_info(db, session.id, info)
         return session, self._make_video_dir(session)
 
     def _make_video_dir(self, session: SessionInfo) -> Path:
@@ -660,12 +661,11 @@ class Recorder:
         """The source's own health (cumulative since it opened), when it reports one."""
         return source_health.report(self.source, "health")
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, failure: str | None) -> None:
         self.stop_requested.set()
         if self.trial is not None:
             self._finish("aborted", time.monotonic_ns(),
-                         f"recorder failed: {self._failure}" if self._failure else
-                         "recorder failed")
+                         f"recorder failed: {failure}" if failure else "recorder failed")
         if self._next_go is not None:
             _drop_go(self._next_go, "the recording stopped first")
         if self._capture_thread is not None:
