@@ -271,12 +271,15 @@ class Recorder:
         return path
 
     def _open_devices(self, ctx: PluginContext) -> None:
-        for kind, choices, opened in (("trigger", self.config.triggers, self._triggers),
-                                      ("tracker", self.config.trackers, self._trackers)):
-            for choice in choices:
-                dev = self.host.get(kind, choice.plugin).create(choice.options, ctx)
+        """Every trigger and tracker is created (options checked, files read) before any
+        starts: a configuration error in the last one must not come after a port was opened."""
+        groups = (("trigger", self.config.triggers, self._triggers),
+                  ("tracker", self.config.trackers, self._trackers))
+        for kind, choices, opened in groups:
+            opened.extend(self.host.get(kind, c.plugin).create(c.options, ctx) for c in choices)
+        for kind, choices, opened in groups:
+            for choice, dev in zip(choices, opened):
                 _start_or_fail(f"{kind} {choice.plugin!r}", dev.start)
-                opened.append(dev)
 
     def _start_capture(self) -> None:
         _start_or_fail(f"source {self.config.source.plugin!r}", self.source.open)
@@ -770,6 +773,8 @@ def trial_metrics(t_ns: list[int], points: dict[str, list[list[float]]], go_t_ns
 
 
 def _sample_row(trial_id: int, s: TrackerSample) -> dict[str, Any]:
-    return {"trial_id": trial_id, "sensor": s.sensor, "t_ns": s.t_ns, "frame": s.frame,
+    # named as keypoints are (an `index_finger_tip` sensor is the clinical `index_tip`)
+    return {"trial_id": trial_id, "sensor": canonical_name(s.sensor), "t_ns": s.t_ns,
+            "frame": s.frame,
             "x_mm": s.x_mm, "y_mm": s.y_mm, "z_mm": s.z_mm, "qw": s.qw, "qx": s.qx,
             "qy": s.qy, "qz": s.qz, "quality": s.quality, "flags": s.flags}

@@ -13,7 +13,7 @@ from edge_agent import config as config_mod
 from edge_agent import recorder as recorder_mod
 from edge_agent.recorder import Recorder
 from edge_agent.store import Store
-from edge_agent.types import PluginError
+from edge_agent.types import PluginError, TrackerSample
 
 
 def dense_truth_metrics(go_s):
@@ -533,3 +533,24 @@ def test_a_go_just_after_a_trial_starts_the_next_with_its_whole_pre_roll(tmp_pat
     # the pre-roll 1.1..1.3 s is in both trials, and its 21 frames were detected once
     assert second["start_t_ns"] < first["end_t_ns"]
     assert rec.detector.n == 131 + 131 - 21
+
+
+def test_every_device_is_created_before_any_starts(tmp_path, host):
+    """A tracker whose file was malformed failed after the trigger box's port had been opened
+    and pinged."""
+    from hil_mocks.trigger_box import TriggerBox
+
+    (tmp_path / "em.csv").write_text("time,sensor,x,y,z\n0,wrist,1,2,3\n")
+    with TriggerBox() as box:
+        cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=100, start_ns=0,
+                          triggers=[{"plugin": "serial-trigger", "port": box.port}],
+                          trackers=[{"plugin": "em-csv", "path": "em.csv"}])
+        with pytest.raises(PluginError, match="no column 't_s'"):
+            Recorder(cfg, host).run()
+        assert box.commands == []
+
+
+def test_tracker_samples_are_stored_under_the_clinical_names():
+    """A sensor named index_finger_tip was stored so, and compare looks for index_tip."""
+    sample = TrackerSample("index_finger_tip", 1, 0, 1.0, 2.0, 3.0, 1.0, 0.0, 0.0, 0.0)
+    assert recorder_mod._sample_row(7, sample)["sensor"] == "index_tip"
