@@ -29,8 +29,8 @@ Column mapping (all options, with defaults; see docs/em-csv.md for worked exampl
 * ``delimiter = ""`` (detect among comma, semicolon, tab), ``decimal = "."`` (``","`` for
   exports with decimal commas), ``skip_rows = 0`` (lines of preamble before the header).
 
-A structural problem (missing file, missing column, bad option) fails `start()` with a message
-naming the file and the column. A bad row (unparseable time, time going backwards) is counted,
+A structural problem (missing file, missing column, bad option) is a PluginError when the
+tracker is created, naming the file and the column. A bad row (unparseable time, time going backwards) is counted,
 logged once and skipped; an empty position cell is a missing sample for that sensor only.
 """
 
@@ -99,12 +99,8 @@ class EmCsv:
             raise self._fail("position_columns must name 3 columns")
         if len(o["quaternion_columns"]) not in (0, 4):
             raise self._fail("quaternion_columns must name 4 columns (w, x, y, z) or none")
-        if not o["time_column"] and o["sample_rate_hz"] <= 0:
+        if not o["time_column"] and o["sample_rate_hz"] == 0:
             raise self._fail("without a time_column, sample_rate_hz must be positive")
-        if o["time_scale_s"] <= 0 or o["length_scale_mm"] <= 0:
-            raise self._fail("time_scale_s and length_scale_mm must be positive")
-        if o["skip_rows"] < 0:
-            raise self._fail("skip_rows must be >= 0")
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -259,9 +255,11 @@ def register_trackers(register):
             "layout": Option(str, "long", '"long" (row per sensor sample) or "wide"',
                              choices=("long", "wide")),
             "time_column": Option(str, "t_s", 'time column; "" when rows are evenly spaced'),
-            "time_scale_s": Option(float, 1.0, "seconds per unit of the time column"),
-            "sample_rate_hz": Option(float, 0.0, "row rate when there is no time column"),
-            "length_scale_mm": Option(float, 1.0, "mm per position unit (10: cm, 25.4: in)"),
+            "time_scale_s": Option(float, 1.0, "seconds per unit of the time column", above=0),
+            "sample_rate_hz": Option(float, 0.0, "row rate when there is no time column",
+                                     at_least=0),
+            "length_scale_mm": Option(float, 1.0, "mm per position unit (10: cm, 25.4: in)",
+                                      above=0),
             "sensor_column": Option(str, "sensor", "long layout: the sensor id column"),
             "position_columns": Option(list, ["x_mm", "y_mm", "z_mm"],
                                        "long layout: x, y, z columns"),
@@ -271,7 +269,7 @@ def register_trackers(register):
             "sensors": Option(dict, {}, "sensor id → keypoint name"),
             "delimiter": Option(str, "", 'field separator; "" detects , ; or tab'),
             "decimal": Option(str, ".", 'decimal mark, "." or ","', choices=(".", ",")),
-            "skip_rows": Option(int, 0, "preamble lines before the header"),
+            "skip_rows": Option(int, 0, "preamble lines before the header", at_least=0),
             "realtime": Option(bool, True, "emit each sample at its time (false: all at once)"),
             "offset_s": Option(float, 0.0, "where the first sample lands after start()"),
         },

@@ -139,9 +139,6 @@ class NdiAurora(SerialDevice):
         self.frame_rate_hz: float = options["frame_rate_hz"]
         self.poll_interval_s: float = options["poll_interval_s"]
         self.reply_timeout_s: float = options["reply_timeout_s"]
-        if self.frame_rate_hz <= 0 or self.poll_interval_s < 0 or self.reply_timeout_s <= 0:
-            raise PluginError(f"{self.source}: frame_rate_hz and reply_timeout_s must be "
-                              "positive, poll_interval_s not negative")
         self.clock = DeviceClock(self, self.frame_rate_hz, options["clock_window_s"])
         self.handles: list[str] = []
         self._last_frame: dict[int, int] = {}
@@ -399,10 +396,10 @@ def register_trackers(register):
         options={
             **serial_options(115200),
             "sensors": Option(dict, {}, 'port handle → keypoint, e.g. { "0A" = "thumb_tip" }'),
-            "frame_rate_hz": Option(float, 40.0, "the unit's measurement rate"),
-            "poll_interval_s": Option(float, 0.005,
-                                      "longest random pause between BX polls"),
-            "reply_timeout_s": Option(float, 1.0, "how long to wait for a reply"),
+            "frame_rate_hz": Option(float, 40.0, "the unit's measurement rate", above=0),
+            "poll_interval_s": Option(float, 0.005, "longest random pause between BX polls",
+                                      at_least=0),
+            "reply_timeout_s": Option(float, 1.0, "how long to wait for a reply", above=0),
             **clock_window_option("frame-clock"),
         },
         summary="NDI Aurora EM tracker (Combined API, BX polling, CRC-checked)",

@@ -210,8 +210,6 @@ class PolhemusLiberty(SerialDevice):
         if any(not 1 <= int(s) <= 16 for s in self.sensors):
             raise PluginError(f"{self.source}: station numbers run from 1 to 16")
         self.frame_rate_hz: float = options["frame_rate_hz"]
-        if self.frame_rate_hz <= 0:
-            raise PluginError(f"{self.source}: frame_rate_hz must be positive")
         needed = self.frame_rate_hz * len(self.sensors or [1]) * (HEADER + BODY.size) * 10
         if needed > self.baudrate:
             self.log.info("%s: the stream needs %.0f bit/s, more than %d baud: fine over USB, "
@@ -292,7 +290,7 @@ def register_trackers(register):
         options={
             **serial_options(115200),
             "sensors": Option(dict, {}, 'station → keypoint, e.g. { "1" = "thumb_tip" }'),
-            "frame_rate_hz": Option(float, 240.0, "the tracker's update rate"),
+            "frame_rate_hz": Option(float, 240.0, "the tracker's update rate", above=0),
             **clock_window_option("frame-clock"),
         },
         summary="Polhemus Liberty/Patriot EM tracker (binary continuous mode)",

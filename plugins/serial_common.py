@@ -36,15 +36,18 @@ class ProtocolError(Exception):
 def serial_options(baudrate: int) -> dict[str, Option]:
     return {
         "port": Option(str, help="serial device path, e.g. /dev/ttyACM0 or a udev symlink"),
-        "baudrate": Option(int, baudrate, "line speed"),
+        "baudrate": Option(int, baudrate, "line speed", above=0),
         "reconnect_max_s": Option(float, 5.0,
-                                  "longest wait between attempts to reopen a lost port"),
+                                  "longest wait between attempts to reopen a lost port",
+                                  above=0),
     }
 
 
 def clock_window_option(counter: str) -> dict[str, Option]:
+    # the fit pairs bins half its window apart: it needs two one-second bins at least
     return {"clock_window_s": Option(float, 300.0,
-                                     f"{counter} history the clock fit uses, in seconds")}
+                                     f"{counter} history the clock fit uses, in seconds",
+                                     at_least=2)}
 
 
 def pyserial_missing() -> str | None:
@@ -89,7 +92,6 @@ class DeviceClock:
 
     def __init__(self, device: SerialDevice, units_per_s: float, window_s: float) -> None:
         self.device = device
-        self.units_per_s = units_per_s
         self.fit = ClockFit(1e9 / units_per_s, window_s=window_s)
         self.unwrapper = Unwrapper(32, self.fit.continuity)
         self._rate_checked = False
@@ -139,10 +141,11 @@ class DeviceClock:
             return
         self._rate_checked = True
         if abs(self.fit.drift_ppm) > MAX_DRIFT_PPM:
-            measured = self.units_per_s * (1 + self.fit.drift_ppm * 1e-6)
+            configured = 1e9 / self.fit.nominal
+            measured = configured * (1 + self.fit.drift_ppm * 1e-6)
             self.device.fault("clock_rate", f"the device counts {measured:.4g} per second, not "
-                                            f"the configured {self.units_per_s:g}; correct the "
-                                            "rate option")
+                                            f"the configured {configured:g}; correct the rate "
+                                            "option")
 
     def _report(self, verdict: Verdict, device_t: int, read_ns: int) -> None:
         if verdict == "rejected":
@@ -166,8 +169,6 @@ class SerialDevice:
         self.port: str = options["port"]
         self.baudrate: int = options["baudrate"]
         self.reconnect_max_s: float = options["reconnect_max_s"]
-        if self.baudrate <= 0:
-            raise PluginError(f"{self.plugin_name}: baudrate must be positive")
         self.ctx = ctx
         self.log = ctx.log.getChild(self.plugin_name)
         self.source = f"{self.plugin_name}:{self.port}"

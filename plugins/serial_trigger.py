@@ -44,15 +44,14 @@ class SerialTrigger(SerialDevice):
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         super().__init__(options, ctx)
         self.ping_interval_s: float = options["ping_interval_s"]
-        if self.ping_interval_s < 0:
-            raise PluginError(f"{self.source}: ping_interval_s must be >= 0 (0 turns probes off)")
         self.clock = DeviceClock(self, 1e6, options["clock_window_s"])
         self._last_seq: dict[bytes, int] = {}
         self._pending: dict[str, int] = {}  # ping token -> host ns sent
         self._token = 0
         self._answered = False
         self._unanswered = 0
-        self._carry = bytearray()  # a partial line the setup read, for the loop to finish
+        self._buf = bytearray()  # the part of a line read so far
+        self._skipping = False  # inside a line that already overflowed MAX_LINE
 
     # -- public ----------------------------------------------------------------------------
 
@@ -81,7 +80,8 @@ class SerialTrigger(SerialDevice):
     def _setup(self, ser: Any) -> None:
         """With probes on, the box must answer a PING before the recording relies on it.
         Lines it sends meanwhile (a TTL edge, a GO) are handled as the loop would."""
-        self._carry.clear()
+        self._buf.clear()
+        self._skipping = False
         if not self.ping_interval_s:
             return
         self._ping(ser)
@@ -90,44 +90,37 @@ class SerialTrigger(SerialDevice):
             if time.monotonic() > deadline:
                 raise PluginError(f"no PONG within {SETUP_REPLY_S:g} s: is a trigger box with "
                                   f"the edge-agent firmware on {self.port}?")
-            data = ser.read(ser.in_waiting or 1)
-            t = time.monotonic_ns()
-            self._carry += data
-            while not self._answered and (end := self._carry.find(b"\n")) >= 0:
-                line = bytes(self._carry[:end])
-                del self._carry[: end + 1]
-                if len(line) > MAX_LINE:
-                    self.fault("overlong_line", line[:40])
-                else:
-                    self._line(line, t)
+            self._feed(ser.read(ser.in_waiting or 1), time.monotonic_ns())
 
     def _loop(self, ser: Any) -> None:
-        buf, self._carry = self._carry, bytearray()
-        skipping = False  # inside a line that already overflowed MAX_LINE
         next_ping = time.monotonic()
         while not self._stop.is_set():
             if self.ping_interval_s and time.monotonic() >= next_ping:
                 self._ping(ser)
                 next_ping = time.monotonic() + self.ping_interval_s
             data = ser.read(ser.in_waiting or 1)
-            t = time.monotonic_ns()
-            if not data:
-                continue
-            buf += data
-            while (end := buf.find(b"\n")) >= 0:
-                line = bytes(buf[:end])
-                del buf[: end + 1]
-                if skipping:
-                    skipping = False
-                elif len(line) > MAX_LINE:
-                    self.fault("overlong_line", line[:40])
-                else:
-                    self._line(line, t)
-            if len(buf) > MAX_LINE and not skipping:
-                self.fault("overlong_line", bytes(buf[:40]))
-                skipping = True
-            if skipping:
-                buf.clear()
+            if data:
+                self._feed(data, time.monotonic_ns())
+
+    def _feed(self, data: bytes, t_ns: int) -> None:
+        """Each complete line, after what came before, to `_line`; a line longer than
+        MAX_LINE is counted and skipped to its end."""
+        buf = self._buf
+        buf += data
+        while (end := buf.find(b"\n")) >= 0:
+            line = bytes(buf[:end])
+            del buf[: end + 1]
+            if self._skipping:
+                self._skipping = False
+            elif len(line) > MAX_LINE:
+                self.fault("overlong_line", line[:40])
+            else:
+                self._line(line, t_ns)
+        if len(buf) > MAX_LINE and not self._skipping:
+            self.fault("overlong_line", bytes(buf[:40]))
+            self._skipping = True
+        if self._skipping:
+            buf.clear()
 
     def _ping(self, ser: Any) -> None:
         if self._pending and self._answered:
@@ -201,7 +194,8 @@ def register_triggers(register):
         options={
             **serial_options(115200),
             "ping_interval_s": Option(float, 1.0,
-                                      "seconds between PING clock probes (0 turns them off)"),
+                                      "seconds between PING clock probes (0 turns them off)",
+                                      at_least=0),
             **clock_window_option("device-clock"),
         },
         summary="trigger box over serial: GO cues and TTL edges on the host clock",

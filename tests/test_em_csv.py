@@ -157,3 +157,11 @@ def test_a_file_error_is_bad_config_for_record(tmp_path):
                          timeout=120)
     assert res.returncode == 2, res.stderr
     assert "no column 't_s'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("option", ["time_scale_s", "length_scale_mm"])
+def test_a_scale_that_is_not_a_finite_positive_number_is_refused(host, tmp_path, option):
+    """nan passed the hand-written `<= 0` check: every time became nan and the replay died."""
+    with pytest.raises(PluginError, match=f"{option} must be above 0, not nan"):
+        make(host, tmp_path, Sink(), "t_s,sensor,x_mm,y_mm,z_mm\n0,wrist,1,2,3\n",
+             **{option: float("nan")})
