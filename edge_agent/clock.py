@@ -279,7 +279,7 @@ class ClockFit:
         if verdict == "restarted":
             self.n_restarts += 1
             self._forget()
-        if verdict == "accepted" and self.continuity.read_late and self._d0 is not None:
+        if verdict == "accepted" and self.continuity.read_late:
             # a bin of backlog alone would have a minimum late by the stall and bend the fit
             return verdict
         self._insert(device, host_ns)

@@ -215,8 +215,8 @@ class Crop:
     """The (1, size, size, 3) BGR byte tensor of a ROI, as ImageToTensor makes it.
 
     The provisioned models take the crop's bytes as they are (their [0, 1] RGB normalisation is
-    folded into the first convolution, and the cast and channel reorder are in the graph), so
-    the crop is one affine warp into a buffer reused from frame to frame. The tensor is valid
+    folded into the first convolution, which reads the channels-last bytes directly), so the
+    crop is one affine warp into a buffer reused from frame to frame. The tensor is valid
     until the next call, which is all a session run needs.
     """
 

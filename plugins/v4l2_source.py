@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import collections
 import glob
-import itertools
 import logging
 import os
 import re
@@ -502,9 +501,8 @@ class V4L2Source:
         of bunched host reads cannot shrink the period and turn every later frame into drops.
         """
         self._intervals_ns.append(gap_ns)
-        recent_ns = itertools.islice(self._intervals_ns,
-                                     max(len(self._intervals_ns) - RATE_WINDOW_INTERVALS, 0), None)
-        typical_ns = statistics.median_high(list(recent_ns))
+        recent_ns = list(self._intervals_ns)[-RATE_WINDOW_INTERVALS:]
+        typical_ns = statistics.median_high(recent_ns)
         singles_ns = [d for d in self._intervals_ns if abs(d - typical_ns) < typical_ns / 3]
         return max(sum(singles_ns) / len(singles_ns), self._nominal_period_ns)
 

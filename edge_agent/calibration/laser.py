@@ -352,7 +352,7 @@ def _check_beam_angles(samples: LaserSamples, groups: list[_GroupMap], d_E: np.n
     for k, label in enumerate(samples.plane_labels):
         beams = [g.R @ d_E for g in groups if g.plane == k]
         widest = max((math.degrees(math.acos(min(1.0, abs(float(a @ b)))))
-                      for i, a in enumerate(beams) for b in beams[i + 1:]), default=0.0)
+                      for i, a in enumerate(beams) for b in beams[i + 1:]))
         if widest < MIN_BEAM_ANGLE_DEG:
             raise LaserCalibrationError(
                 f"plane {label}: its orientation groups point the beam the same way (widest "
@@ -401,9 +401,6 @@ def closed_form(samples: LaserSamples, image_size: tuple[int, int],
             dR = h.R[None] - R_i
             rows.append(np.einsum("ni,nij->nj", m, dR[:, :, 1:]))
             rhs.append(np.sum(m * (samples.p_BE_mm[g.idx] - p0), axis=1))
-    if not rows:
-        raise LaserCalibrationError("every plane needs at least two orientation groups with "
-                                    "different beam directions")
     rows_a = np.vstack(rows)
     if np.linalg.svd(rows_a, compute_uv=False)[-1] < 1e-6 * max(1.0, np.abs(rows_a).max()):
         raise LaserCalibrationError("the tool orientations are too similar to locate the laser "

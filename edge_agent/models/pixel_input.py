@@ -109,7 +109,7 @@ def _widen(node, graph, initialisers: dict, channels: int, input_name: str) -> N
 
     weight_name = _own_conv_weights(node, graph, initialisers, input_name, "read image bytes")
     attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
-    if attrs.get("group", 1) != 1 or any(d != 1 for d in attrs.get("dilations", [1, 1])):
+    if _group(node) != 1 or any(d != 1 for d in attrs.get("dilations", [1, 1])):
         raise ValueError(f"Conv {node.name!r} is grouped or dilated; its channels cannot be "
                          "interleaved into rows")
     if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):

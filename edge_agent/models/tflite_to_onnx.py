@@ -51,8 +51,8 @@ def convert(tflite_bytes: bytes, *, output_names: Sequence[str] | None = None,
             input_layout: str = "nhwc"):
     """Convert a float TFLite model to an `onnx.ModelProto` (checked by `onnx.checker`).
 
-    `input_layout="nchw"` declares 4-D inputs channels-first, so a caller that builds NCHW
-    tensors itself (from a crop, as `onnx-hands` does) saves the graph's leading Transpose.
+    `input_layout="nchw"` declares 4-D inputs channels-first, the layout
+    `pixel_input.fold_pixel_input` and `take_image_bytes` work on, without a leading Transpose.
     """
     import onnx
 
