@@ -13,6 +13,7 @@ from edge_agent import config as config_mod
 from edge_agent.cli import cli
 from edge_agent.cli_record import run_recorder  # also registers the commands
 from edge_agent.recorder import Recorder
+from agent_config import record_config
 
 
 @pytest.fixture(scope="module")
@@ -109,12 +110,8 @@ def test_console_script_bad_config_exit_2(tmp_path):
 
 
 def test_record_with_a_missing_serial_port_is_exit_1(tmp_path):
-    (tmp_path / "cam.json").write_text(json.dumps({"image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
-                                                    "dist": [0, 0, 0, 0, 0]}))
-    cfg = tmp_path / "agent.toml"
-    cfg.write_text('[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
-                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
-                   '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n')
+    cfg = record_config(tmp_path, '[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
+                                  '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n')
     res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(cfg)],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 1, res.stderr
@@ -143,13 +140,9 @@ def test_record_without_a_camera_is_exit_1_within_15_s(tmp_path, source):
 def test_the_config_log_level_holds_unless_the_command_line_sets_one(tmp_path, flags, level):
     import logging
 
-    (tmp_path / "cam.json").write_text(json.dumps({"image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
-                                                    "dist": [0, 0, 0, 0, 0]}))
-    cfg = tmp_path / "agent.toml"
-    cfg.write_text('[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
-                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
-                   '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n'
-                   '[log]\nlevel = "ERROR"\n')
+    cfg = record_config(tmp_path, '[source]\nplugin = "synthetic"\nwidth = 320\nheight = 240\n'
+                                  '[[trigger]]\nplugin = "serial-trigger"\nport = "/dev/ttyNOPE0"\n'
+                                  '[log]\nlevel = "ERROR"\n')
     root = logging.getLogger()
     before = root.level
     try:
@@ -184,12 +177,7 @@ def test_a_corrupt_page_is_exit_2_with_one_line(recorded_db, tmp_path, command):
 
 
 def test_recording_into_another_applications_database_is_bad_config(foreign_db):
-    (foreign_db.parent / "cam.json").write_text(json.dumps({
-        "image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
-        "dist": [0, 0, 0, 0, 0]}))
-    cfg = foreign_db.parent / "agent.toml"
-    cfg.write_text(f'[store]\npath = "{foreign_db.name}"\n'
-                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n')
+    cfg = record_config(foreign_db.parent, f'[store]\npath = "{foreign_db.name}"\n')
     res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(cfg)],
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2, res.stderr  # the unit does not restart on 2
@@ -277,12 +265,8 @@ def test_a_failing_disk_is_a_runtime_failure_not_a_bad_database(recorded_db, mon
     assert res.exit_code == 1, res.output
     assert res.output.strip() == (f"edge-agent: error: {recorded_db}: cannot update the "
                                   "database: disk I/O error")
-    (recorded_db.parent / "cam.json").write_text(json.dumps({
-        "image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
-        "dist": [0, 0, 0, 0, 0]}))
-    cfg = recorded_db.parent / "disk.toml"
-    cfg.write_text(f'[store]\npath = "{recorded_db.name}"\n'
-                   '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n')
+    cfg = record_config(recorded_db.parent, f'[store]\npath = "{recorded_db.name}"\n',
+                        name="disk.toml")
     monkeypatch.setattr(store_mod.sqlite3, "connect", _disk_error)
     res = CliRunner().invoke(cli, ["record", "--config", str(cfg)])
     assert res.exit_code == 1 and "cannot read the database: disk I/O error" in res.output

@@ -141,12 +141,10 @@ def test_csvs_from_a_spreadsheet_are_read_and_other_encodings_named(tmp_path):
     write_em(tmp_path / "em.csv", 0.0)
     em = tmp_path / "em.csv"
     em.write_bytes(b"\xef\xbb\xbf" + em.read_bytes())  # the byte-order mark Excel writes
-    args = ["compare", "--camera", tmp_path / "cam.csv", "--em", em, "--out", tmp_path / "r.json",
-            "--offset-s", "0"]
-    res = CliRunner().invoke(cli, args)
+    res = run_compare(tmp_path, "--offset-s", "0")
     assert res.exit_code == 0, res.output
     lines = em.read_bytes().split(b"\n")
     lines[3] = lines[3].replace(b"wrist", b"wr\xefst").replace(b"thumb_tip", b"th\xfcmb")
     em.write_bytes(b"\n".join(lines))
-    res = CliRunner().invoke(cli, args)
+    res = run_compare(tmp_path, "--offset-s", "0")
     assert res.exit_code == 2 and "em.csv line 4: not UTF-8 text" in res.output, res.output

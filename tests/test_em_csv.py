@@ -141,20 +141,15 @@ def test_sensor_names_must_be_keypoints(host, tmp_path):
 def test_a_file_error_is_bad_config_for_record(tmp_path):
     """A missing column was found at start(), which every device start failure maps to
     exit 1 (a runtime failure the unit retries forever)."""
-    import json
     import subprocess
     import sys
 
+    from agent_config import record_config
+
     (tmp_path / "em.csv").write_text("time,sensor,x,y,z\n0,wrist,1,2,3\n")
-    (tmp_path / "cam.json").write_text(json.dumps({
-        "image_size": [320, 240], "K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]],
-        "dist": [0, 0, 0, 0, 0]}))
-    (tmp_path / "agent.toml").write_text(
-        '[estimator]\nplugin = "marker-depth"\ncalibration = "cam.json"\n'
-        '[[tracker]]\nplugin = "em-csv"\npath = "em.csv"\n')
-    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config",
-                          str(tmp_path / "agent.toml")], capture_output=True, text=True,
-                         timeout=120)
+    cfg = record_config(tmp_path, '[[tracker]]\nplugin = "em-csv"\npath = "em.csv"\n')
+    res = subprocess.run([sys.executable, "-m", "edge_agent", "record", "--config", str(cfg)],
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode == 2, res.stderr
     assert "no column 't_s'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
 

@@ -95,22 +95,35 @@ def test_an_output_in_a_missing_folder_is_exit_2_before_processing(marker_video,
     assert not any(p.exists() for p in outs.values())  # nothing half written
 
 
-@pytest.mark.parametrize("outputs", [
-    ("--out", "trial.avi"),
-    ("--out", "trial.timestamps.csv"),
-    ("--out", "cam.json"),
-    ("--out", "traj2.csv", "--keypoints-out", "trial.avi"),
-    ("--out", "same.csv", "--keypoints-out", "same.csv"),
+def test_the_output_folder_is_checked_before_the_input_is_opened(tmp_path):
+    """The input here is no video: a check made after opening it would report that instead."""
+    not_a_video = tmp_path / "notes.txt"
+    not_a_video.write_text("not a video")
+    res = run_process(not_a_video, "--detector", "color-markers", "--estimator", "marker-depth",
+                      "--out", tmp_path / "no" / "t.csv")
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"edge-agent: error: {tmp_path / 'no' / 't.csv'}: no such "
+                                  f"directory {tmp_path / 'no'}")
+
+
+OVERWRITTEN, SAME = "is also an input of this command", "are the same file"
+
+
+@pytest.mark.parametrize("outputs, message", [
+    (("--out", "trial.avi"), OVERWRITTEN),
+    (("--out", "trial.timestamps.csv"), OVERWRITTEN),
+    (("--out", "cam.json"), OVERWRITTEN),
+    (("--out", "traj2.csv", "--keypoints-out", "trial.avi"), OVERWRITTEN),
+    (("--out", "same.csv", "--keypoints-out", "same.csv"), SAME),
 ])
-def test_an_output_over_an_input_or_another_output_is_refused(marker_video, outputs):
+def test_an_output_over_an_input_or_another_output_is_refused(marker_video, outputs, message):
     """`--out trial.avi` replaced the recorded video with the CSV, with exit 0."""
     tmp, _, _ = marker_video
     before = {p.name: p.read_bytes() for p in tmp.iterdir() if p.is_file()}
     args = [a if a.startswith("--") else tmp / a for a in outputs]
     res = run_process(tmp / "trial.avi", "--detector", "color-markers", "--estimator",
                       "marker-depth", "--calibration", tmp / "cam.json", *args)
-    assert res.returncode == 2
-    assert "would be overwritten" in res.stderr or "are the same file" in res.stderr, res.stderr
+    assert res.returncode == 2 and message in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
     assert {p.name: p.read_bytes() for p in tmp.iterdir() if p.is_file()} == before
 
