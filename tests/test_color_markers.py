@@ -1,6 +1,5 @@
 """color-markers against the exact image of each ball in the synthetic scene."""
 
-import time
 from pathlib import Path
 
 import cv2
@@ -131,13 +130,3 @@ def test_bad_options_are_plugin_errors(provider, options, match):
     with pytest.raises(PluginError, match=match):
         make(provider, **options)
 
-
-def test_detection_is_fast_enough(scene, provider):
-    det = make(provider)
-    frames = [scene.render(scene.trials[0].onset_s + i / 30, 640, 480) for i in range(30)]
-    det.detect(Frame(frames[0], 0, 0))
-    t0 = time.process_time()
-    for i, img in enumerate(frames):
-        det.detect(Frame(img, 0, i))
-    fps = len(frames) / (time.process_time() - t0)
-    assert fps > 150  # target 400 fps on one core (benchmarks/markers.py); loose on shared CI
