@@ -581,7 +581,6 @@ class Recorder:
         trial.n_frames += 1
         trial.n_dropped += dropped
         tid = trial.info.id
-        trial.video.write(frame.image, index, frame.t_ns)
         row = {"trial_id": tid, "frame_index": index, "seq": frame.seq, "t_ns": frame.t_ns,
                "device_t_ns": frame.device_t_ns, "dropped_before": dropped}
         if buffered.keypoints is None and buffered.late:
@@ -593,7 +592,10 @@ class Recorder:
                 buffered.keypoints = self._plugin_call("detector", self.detector.detect, frame)
             kps = buffered.keypoints
             row.update(hand=kps.hand, hand_score=kps.hand_score)
-        finally:  # a frame whose detection failed is still recorded
+        finally:  # a frame whose detection failed is still recorded, in the video too
+            # encoded after detection, so the encoder does not take the second core from a
+            # detector whose thread pool uses both (benchmarks/bench_hands_recorder.py)
+            trial.video.write(frame.image, index, frame.t_ns)
             self.writer.insert("frames", row)
         self.writer.insert_many("keypoints", [
             {"trial_id": tid, "frame_index": index, "name": canonical_name(k.name),

@@ -1,4 +1,6 @@
+import os
 import sqlite3
+import sys
 import threading
 import time
 
@@ -97,6 +99,22 @@ def test_run_commits_at_once_not_at_the_end_of_the_batch_interval(tmp_path):
     assert time.monotonic() - t0 < 1.0
     writer.close()
 
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
+def test_the_writer_thread_runs_nicer_than_the_recorder_and_nothing_else_does(tmp_path):
+    """Its batched commits must not take a core from the detector's thread pool mid-frame."""
+    from edge_agent.store import Writer
+    from edge_agent.store import store as st
+
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    writer = Writer(tmp_path / "nice.db")
+    try:
+        assert os.getpriority(os.PRIO_PROCESS, writer._thread.native_id) == \
+            min(19, mine + st.WRITER_NICE_INCREMENT)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
+    finally:
+        writer.close()
 
 
 def test_a_failing_call_undoes_its_own_writes_and_the_batch_keeps_the_rest(tmp_path):

@@ -142,6 +142,39 @@ def test_frames_keep_the_hand_and_a_failing_detector_loses_no_frame(tmp_path, ho
     assert len(frames) == 41  # the 40 detected and the one the detector failed on
     assert {(f["hand"], f["hand_score"]) for f in frames[:40]} == {("right", 1.0)}
     assert (frames[40]["hand"], frames[40]["hand_score"]) == (None, None)
+    with Store(cfg.store_path) as store:
+        (trial,) = store.trials(rec.session.id)
+    lines = (cfg.store_path.parent / trial["timestamps_path"]).read_text().splitlines()
+    assert len(lines) == 1 + 41  # the video has the failed frame too
+
+
+def test_each_frame_goes_to_the_video_after_its_detection(tmp_path, host, monkeypatch):
+    """The encoder, started before detection, took the second core from a detector whose
+    thread pool needs both (benchmarks/bench_hands_recorder.py)."""
+    import fakeplugins
+
+    from edge_agent import video
+
+    order = []
+    detect, write = fakeplugins.TruthDetector.detect, video.VideoSink.write
+
+    def logged_detect(self, frame):
+        order.append(("detect", frame.seq))
+        return detect(self, frame)
+
+    def logged_write(self, image, frame_index, t_ns):
+        order.append(("video", frame_index))
+        write(self, image, frame_index, t_ns)
+
+    monkeypatch.setattr(fakeplugins.TruthDetector, "detect", logged_detect)
+    monkeypatch.setattr(video.VideoSink, "write", logged_write)
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=100, start_ns=start, duration=0.4)
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    (result,) = rec.run()
+    assert result.n_frames > 30
+    assert [kind for kind, _ in order] == ["detect", "video"] * result.n_frames
+    assert [i for kind, i in order if kind == "video"] == list(range(result.n_frames))
 
 
 

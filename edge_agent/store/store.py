@@ -12,8 +12,10 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import os
 import queue
 import sqlite3
+import sys
 import threading
 import time
 from concurrent.futures import Future
@@ -236,6 +238,26 @@ class Store:
             "from frames where trial_id = ? order by frame_index", [trial_id])
 
 
+#: How much nicer than the recorder the writer's thread runs. It commits in bursts (a batch per
+#: flush interval), and a burst that takes the second core in the middle of a frame stalls a
+#: detector whose thread pool needs both (`benchmarks/bench_hands_recorder.py`); behind in CPU,
+#: it only commits a little later, as its queue holds everything.
+WRITER_NICE_INCREMENT = 10
+
+
+def _lower_own_priority(increment: int) -> None:
+    """Linux keeps a nice value per thread (setpriority(2) on the thread's id); elsewhere the
+    call would renice the whole process, so it is left alone."""
+    if not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid)
+                                                 + increment))
+    except OSError as exc:  # a sandbox without the call: slower commits, nothing lost
+        log.warning("store writer keeps its priority: %s", exc)
+
+
 class Writer:
     """One thread, one connection, batched commits. Methods are safe to call from any thread."""
 
@@ -295,6 +317,7 @@ class Writer:
     # -- the thread ----------------------------------------------------------------------
 
     def _run(self) -> None:
+        _lower_own_priority(WRITER_NICE_INCREMENT)
         try:
             self._db = open_database(self.path, create=True)
         except Exception as exc:  # noqa: BLE001 - the opener waits on _ready and must hear why
