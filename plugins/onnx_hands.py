@@ -9,8 +9,15 @@ ROI and the palm detector runs only when a hand is lost or its presence score dr
 
 Why not mediapipe itself: it pulls in its own graph runtime, executor threads and OpenCV build
 (and its last release with these models pins old dependencies); here each model is one
-onnxruntime session with one intra-op thread by default, so on a 2-core clinic box detector
-and recorder do not fight over the cores.
+onnxruntime session whose threads are ours to set. Two intra-op threads by default (one on a
+one-core machine): on the 2-core clinic box they cut a tracked frame from about 5 to 3.5 ms.
+They do not fight the recorder over the cores because the pool's workers stop spinning the
+moment a run returns (`session.force_spinning_stop`): spinning on, the idle pool of one session
+held a core through the other's run and through the wait for the next frame (palm detection
+on every frame took 21 ms instead of 13, and a recording 14 ms more CPU per frame). The recorder
+does its part: the trial video is encoded after detection, and the store's writer runs nicer.
+`benchmarks/bench_detectors.py --threads 1,2` and `benchmarks/bench_hands_recorder.py` measure
+both settings.
 
 Conventions match `mediapipe-hands` so the two can be swapped: keypoints are named as
 `types.HAND_LANDMARKS` (`index_finger_tip` answers to `index_tip` too), pixel centres are
@@ -23,6 +30,7 @@ carry the hand presence score as their confidence.
 from __future__ import annotations
 
 import importlib.util
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,11 +48,38 @@ from .hand_common import MODELS
 #: hand_landmark_tracking_cpu.pbtxt: AssociationNormRectCalculator min_similarity_threshold
 _SAME_HAND_IOU = 0.5
 
+#: Measured better than 1 on the 2-core box; more than 2 cores were not there to measure.
+MAX_DEFAULT_THREADS = 2
+
+
+def default_intra_op_threads() -> int:
+    """Two, or fewer where the process may use fewer cores: a second thread without a second
+    core only waits for the first."""
+    usable = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+              else os.cpu_count() or 1)
+    return max(1, min(MAX_DEFAULT_THREADS, usable))
+
+
 OPTIONS = {
     **hand_common.OPTIONS,
-    "intra_op_threads": Option(int, 1, "onnxruntime intra-op threads per model session",
-                               at_least=1),
+    "intra_op_threads": Option(int, default_intra_op_threads(),
+                               "onnxruntime intra-op threads per model session (default: 2, "
+                               "or 1 on a one-core machine)", at_least=1),
 }
+
+
+def session_options(intra_op_threads: int):
+    """How onnx-hands runs a model: one sequential graph, `intra_op_threads` threads whose
+    workers stop spinning as soon as a run returns (see the module's docstring)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = intra_op_threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.add_session_config_entry("session.force_spinning_stop", "1")
+    return so
 
 
 def _model_files(model: str) -> tuple[str, str]:
@@ -107,11 +142,7 @@ class OnnxHands:
 
         from edge_agent import models
 
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = options["intra_op_threads"]
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so = session_options(options["intra_op_threads"])
         palm_file, landmark_file = _model_files(options["model"])
         try:
             self._palm = ort.InferenceSession(str(models.model_path(palm_file)), so,

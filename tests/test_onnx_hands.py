@@ -182,6 +182,23 @@ def test_options_out_of_their_bounds_are_named(key, value, message):
     assert onnx_hands.OPTIONS[key].problem(key, value) == message
 
 
+@pytest.mark.parametrize("usable_cores, threads", [(1, 1), (2, 2), (8, 2)])
+def test_two_threads_by_default_unless_the_process_has_one_core(monkeypatch, usable_cores,
+                                                                threads):
+    monkeypatch.setattr(onnx_hands.os, "sched_getaffinity", lambda pid: set(range(usable_cores)))
+    assert onnx_hands.default_intra_op_threads() == threads
+
+
+def test_both_sessions_stop_spinning_when_a_run_returns(provisioned):
+    """Spinning on, one session's idle workers held the second core through the other's run:
+    palm detection on every frame took 21 ms at 2 threads instead of 13 ms at 1."""
+    detector = onnx_hands.OnnxHands(options(intra_op_threads=2))
+    for session in (detector._palm, detector._landmark):
+        so = session.get_session_options()
+        assert so.intra_op_num_threads == 2
+        assert so.get_session_config_entry("session.force_spinning_stop") == "1"
+
+
 def test_model_and_hand_are_enumerated_options():
     assert "model must be one of 'lite', 'full'" in onnx_hands.OPTIONS["model"].problem("model", "heavy")
     assert "hand must be one of 'any', 'left', 'right'" in onnx_hands.OPTIONS["hand"].problem("hand", "both")
