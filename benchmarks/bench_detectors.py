@@ -38,6 +38,7 @@ import numpy as np
 
 from edge_agent.plugins import PluginUnavailable, default_host
 from edge_agent.types import Frame, Keypoints2D, PluginContext
+from edge_agent_plugins.onnx_hands import default_intra_op_threads
 
 PHOTO = Path(__file__).resolve().parent.parent / "tests" / "data" / "hands" / "hand_side_src.jpg"
 WIDTH, HEIGHT = 640, 480
@@ -114,19 +115,19 @@ class LandmarkModelAlone:
 
     On a shared virtual machine the host's speed drifts by tens of percent from one minute
     to the next; this row, interleaved with the others, shows how much of a detector's time
-    is the model itself in this very run. It takes the intra-op thread count of the first
-    onnx-hands rows, so it is their model as they run it.
+    is the model itself in this very run. It runs with the thread count and session options
+    the targets are judged at, so it is their model as they run it.
     """
 
     def __init__(self, threads: int) -> None:
         import onnxruntime as ort
 
         from edge_agent import models
+        from edge_agent_plugins.onnx_hands import session_options
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         self.session = ort.InferenceSession(str(models.model_path("hand_landmark_lite.onnx")),
-                                            options, providers=["CPUExecutionProvider"])
+                                            session_options(threads),
+                                            providers=["CPUExecutionProvider"])
         self.tensor = np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3),
                                                         dtype=np.uint8)
 
@@ -167,13 +168,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=60, help="frames in the clip")
     parser.add_argument("--rounds", type=int, default=5, help="passes over the clip per detector")
-    parser.add_argument("--threads", default="1",
-                        help="onnx-hands intra-op thread counts to compare, e.g. 1,2")
+    parser.add_argument("--threads", default=str(default_intra_op_threads()),
+                        help="onnx-hands intra-op thread counts to compare, e.g. 1,2 "
+                             "(default: onnx-hands' own default here)")
     parser.add_argument("--cold-frames", action="store_true",
                         help="pre-render the clip, so each frame is read from main memory")
     parser.add_argument("--json", action="store_true", help="print one JSON document")
     args = parser.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
+    # the targets are judged at the detector's default thread count when it is among them
+    judged = default_intra_op_threads() if default_intra_op_threads() in threads else threads[0]
 
     host = default_host()
     ctx = PluginContext(config_dir=Path.cwd(), data_dir=Path.cwd())
@@ -195,7 +199,7 @@ def main() -> None:
         sys.exit("bench_detectors: onnx-hands is unavailable; " + "; ".join(notes))
     # no hand and no baseline: its ratio would compare it with a detector finding one
     runs[MODEL_ALONE] = {"plugin": "model", "options": {}, "ms": [], "found": 0, "cpu_s": 0.0,
-                         "detector": LandmarkModelAlone(threads[0])}
+                         "detector": LandmarkModelAlone(judged)}
 
     for run in runs.values():  # warm-up: first inference allocates, first frame detects
         run["clip"] = marker_frames if run["plugin"] == "color-markers" else frames
@@ -213,7 +217,7 @@ def main() -> None:
                 run["cpu_s"] += (time.process_time_ns() - cpu0) / 1e9
                 run["found"] += bool(kp.points)
 
-    fallback = "onnx-hands lite every-frame" + thread_suffix(threads[0], threads)
+    fallback = "onnx-hands lite every-frame" + thread_suffix(judged, threads)
     rows = []
     for label, run in runs.items():
         ms = np.array(run["ms"])
@@ -229,7 +233,7 @@ def main() -> None:
                      "palm_runs_per_frame": (run["detector"].palm_runs - run["palm_runs0"])
                      / len(ms) if run["plugin"] == "onnx-hands" else None})
     medians = {r["detector"]: r["median_ms"] for r in rows}
-    tracking = "onnx-hands lite tracking" + thread_suffix(threads[0], threads)
+    tracking = "onnx-hands lite tracking" + thread_suffix(judged, threads)
     share_note = (f"{tracking}: {medians[tracking]:.2f} ms, of which the landmark model alone "
                   f"takes {medians[MODEL_ALONE]:.2f} ms in this run; the rest is the crop, "
                   "the projection and the next ROI" if tracking in medians else "")

@@ -17,12 +17,14 @@ FULL = [
     ["bench_pipeline.py", "--seconds", "60"],
     ["bench_markers.py"],
     ["bench_detectors.py"],
+    ["bench_hands_recorder.py"],
     ["bench_sources.py", "--seconds", "60"],
     ["bench_serial.py", "--seconds", "60"],
     ["hand_estimators.py"],
 ]
 QUICK = {"bench_pipeline.py": ["--seconds", "10"], "bench_sources.py": ["--seconds", "10"],
-         "bench_serial.py": ["--seconds", "10"], "bench_detectors.py": ["--rounds", "2"]}
+         "bench_serial.py": ["--seconds", "10"], "bench_detectors.py": ["--rounds", "2"],
+         "bench_hands_recorder.py": ["--rounds", "1", "--seconds", "5"]}
 
 
 def main() -> int:
