@@ -38,6 +38,8 @@ from edge_agent_plugins.polhemus_liberty import BODY, HEADER
 
 RATE_HZ = 1000.0
 STATIONS = (1, 2, 3)
+#: keypoint names for the stations, as a clinic's config would give them
+SENSOR_NAMES = ("thumb_tip", "index_tip", "wrist")
 RECORD_BYTES = HEADER + BODY.size
 
 
@@ -125,7 +127,7 @@ def phase(seconds: float, agent: bool, workdir: Path) -> dict:
                        {"port": box.port, "reconnect_max_s": 1.0}, _ctx(events))
         track = _device("tracker", "polhemus-liberty",
                         {"port": lib.port, "reconnect_max_s": 1.0, "frame_rate_hz": RATE_HZ,
-                         "sensors": {str(s): f"s{s}" for s in STATIONS}},
+                         "sensors": dict(zip(map(str, STATIONS), SENSOR_NAMES, strict=True))},
                         _ctx(samples=samples))
         trig.start()
         track.start()
