@@ -2,7 +2,8 @@
 
 Each benchmark prints its own ratios against a baseline measured in the same run; this only
 runs them in sequence (they must not share the two cores with each other). `--quick` shortens
-the long real-time phases for a smoke run; the issue targets are judged on the full runs.
+the long phases for a smoke run (tests/test_benchmarks.py runs each so); the issue targets are
+judged on the full runs.
 """
 
 from __future__ import annotations
@@ -22,9 +23,14 @@ FULL = [
     ["bench_serial.py", "--seconds", "60"],
     ["hand_estimators.py"],
 ]
-QUICK = {"bench_pipeline.py": ["--seconds", "10"], "bench_sources.py": ["--seconds", "10"],
-         "bench_serial.py": ["--seconds", "10"], "bench_detectors.py": ["--rounds", "2"],
-         "bench_hands_recorder.py": ["--rounds", "1", "--seconds", "5"]}
+QUICK = {"bench_pipeline.py": ["--seconds", "4"], "bench_sources.py": ["--seconds", "4"],
+         "bench_serial.py": ["--seconds", "6"], "bench_detectors.py": ["--rounds", "1"],
+         "bench_hands_recorder.py": ["--rounds", "1", "--seconds", "3"]}
+
+
+def runs(quick: bool) -> list[tuple[str, list[str]]]:
+    """(script, arguments) of every benchmark, in the order they run."""
+    return [(script, QUICK.get(script, rest) if quick else rest) for script, *rest in FULL]
 
 
 def main() -> int:
@@ -32,8 +38,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="short real-time phases")
     args = ap.parse_args()
     failed = []
-    for script, *rest in FULL:
-        argv = QUICK.get(script, rest) if args.quick else rest
+    for script, argv in runs(args.quick):
         print(f"\n===== {script} {' '.join(argv)}", flush=True)
         if subprocess.run([sys.executable, str(HERE / script), *argv]).returncode != 0:
             failed.append(script)
