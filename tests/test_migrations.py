@@ -100,7 +100,6 @@ def test_run_commits_at_once_not_at_the_end_of_the_batch_interval(tmp_path):
     writer.close()
 
 
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
 def test_the_writer_thread_runs_nicer_than_the_recorder_and_nothing_else_does(tmp_path):
     """Its batched commits must not take a core from the detector's thread pool mid-frame."""
