@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, Callable, TextIO
 import numpy as np
 
 from . import kinematics as kin
-from . import source_health
+from . import source_health, video
 from .config import Config
 from .plugins import PluginHost, Provider
 from .store import Writer
@@ -595,7 +595,7 @@ class Recorder:
         finally:  # a frame whose detection failed is still recorded, in the video too
             # encoded after detection, so the encoder does not take the second core from a
             # detector whose thread pool uses both (benchmarks/bench_hands_recorder.py)
-            trial.video.write(frame.image, index, frame.t_ns)
+            trial.video.write(frame.image, frame.t_ns)
             self.writer.insert("frames", row)
         self.writer.insert_many("keypoints", [
             {"trial_id": tid, "frame_index": index, "name": canonical_name(k.name),
@@ -635,6 +635,10 @@ class Recorder:
         notes = [reason] if reason else []
         if trial.video.error:  # the data stands; the trial must say its video does not
             notes.append(f"video failed: {trial.video.error}")
+        if trial.video.n_left_out:
+            notes.append(f"{trial.video.n_left_out} frames left out of the video: the encoder "
+                         f"fell {video.MAX_QUEUED_BYTES >> 20} MiB of frames behind the camera "
+                         "(their keypoints and points are stored)")
         if trial.n_undetected:
             notes.append(f"{trial.n_undetected} frames stored without detection: the detector "
                          f"fell more than {MAX_BACKLOG_S:g} s behind the camera")

@@ -6,6 +6,13 @@ waits for it. Video header and CSV are synced whenever the queue runs empty, and
 leaves a playable video and the timestamps of every frame in it up to the last sync. Both files are
 created exclusively: a file already there (another recording's) is an error in `error`,
 never overwritten.
+
+The frames waiting for the encoder are bounded (`MAX_QUEUED_BYTES`). Unbounded, an encoder slower
+than the camera (a 1280×720 frame takes milliseconds to JPEG-encode, a 200 fps OAK gives one every
+5 ms) held every frame of the trial in memory until the box ran out of it. Past the bound a frame
+is left out of the video and counted in `n_left_out`; the recorder stores its frame row, keypoints
+and points as always. The timestamps CSV describes the video as it is: row `frame` is the video's
+frame of that number, and its `t_ns` is the frame's stamp, which finds its row in the database.
 """
 
 from __future__ import annotations
@@ -25,6 +32,9 @@ log = logging.getLogger(__name__)
 SYNC_INTERVAL_S = 0.5
 #: How long closing waits for the encoder to catch up before the trial says its video is short.
 CLOSE_TIMEOUT_S = 30.0
+#: Raw image bytes that may wait for the encoder: about 4.9 s of 640×480 at 60 fps, 0.5 s of
+#: 1280×720 at 200 fps; enough to ride out a stalled disk, not enough to exhaust a clinic box.
+MAX_QUEUED_BYTES = 256 * 1024 * 1024
 
 
 class VideoSink:
@@ -33,13 +43,29 @@ class VideoSink:
         self.timestamps_path = Path(timestamps_path)
         self.fps = fps
         self.error: str | None = None
+        self.n_left_out = 0  # frames not queued: the encoder was MAX_QUEUED_BYTES behind
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._queued_bytes = 0
+        self._queued_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name=f"video-{self.video_path.stem}",
                                         daemon=True)
         self._thread.start()
 
-    def write(self, image: np.ndarray, frame_index: int, t_ns: int) -> None:
-        self._q.put((image, frame_index, t_ns))
+    def write(self, image: np.ndarray, t_ns: int) -> None:
+        with self._queued_lock:
+            if self._queued_bytes + image.nbytes > MAX_QUEUED_BYTES:
+                self.n_left_out += 1
+                if self.n_left_out == 1:
+                    log.warning("video %s: the encoder is %d MiB of frames behind the camera; "
+                                "frames are left out of the video until it catches up",
+                                self.video_path, MAX_QUEUED_BYTES >> 20)
+                return
+            self._queued_bytes += image.nbytes
+        self._q.put((image, t_ns))
+
+    def _dequeued(self, image: np.ndarray) -> None:
+        with self._queued_lock:
+            self._queued_bytes -= image.nbytes
 
     def close(self) -> None:
         self._q.put(None)
@@ -59,12 +85,14 @@ class VideoSink:
                     item = self._q.get()
                     if item is None:
                         break
-                    image, index, t_ns = item
+                    image, t_ns = item
+                    self._dequeued(image)
                     if writer is None:
                         h, w = image.shape[:2]
                         writer = MjpegAviWriter(self.video_path, self.fps, w, h)
+                    csv_row = f"{writer.n_frames},{t_ns}\n"  # the number this frame gets
                     writer.write(image)
-                    csv.write(f"{index},{t_ns}\n")
+                    csv.write(csv_row)
                     if self._q.empty() or time.monotonic() - synced >= SYNC_INTERVAL_S:
                         writer.sync()
                         csv.flush()
@@ -73,8 +101,8 @@ class VideoSink:
             self.error = (f"{exc.filename}: already exists, not overwritten"
                           if isinstance(exc, FileExistsError) else str(exc))
             log.error("video %s: %s", self.video_path, self.error)
-            while self._q.get() is not None:  # keep draining so the recorder never blocks
-                pass
+            while (item := self._q.get()) is not None:  # drained, so the recorder never blocks
+                self._dequeued(item[0])
         finally:
             if writer is not None:
                 try:

@@ -159,12 +159,12 @@ def test_each_frame_goes_to_the_video_after_its_detection(tmp_path, host, monkey
     detect, write = fakeplugins.TruthDetector.detect, video.VideoSink.write
 
     def logged_detect(self, frame):
-        order.append(("detect", frame.seq))
+        order.append(("detect", frame.t_ns))
         return detect(self, frame)
 
-    def logged_write(self, image, frame_index, t_ns):
-        order.append(("video", frame_index))
-        write(self, image, frame_index, t_ns)
+    def logged_write(self, image, t_ns):
+        order.append(("video", t_ns))
+        write(self, image, t_ns)
 
     monkeypatch.setattr(fakeplugins.TruthDetector, "detect", logged_detect)
     monkeypatch.setattr(video.VideoSink, "write", logged_write)
@@ -174,7 +174,7 @@ def test_each_frame_goes_to_the_video_after_its_detection(tmp_path, host, monkey
     (result,) = rec.run()
     assert result.n_frames > 30
     assert [kind for kind, _ in order] == ["detect", "video"] * result.n_frames
-    assert [i for kind, i in order if kind == "video"] == list(range(result.n_frames))
+    assert order[0::2] == [("detect", t) for _, t in order[1::2]]  # each frame's own pair
 
 
 
@@ -235,6 +235,34 @@ def test_a_trial_whose_video_failed_says_so(tmp_path, host, monkeypatch):
     with Store(cfg.store_path) as store:
         (trial,) = store.trials(rec.session.id)
     assert "video failed" in trial["end_reason"] and "No space left" in trial["end_reason"]
+
+
+def test_frames_the_encoder_cannot_keep_up_with_are_left_out_of_the_video_only(
+        tmp_path, host, monkeypatch):
+    from edge_agent import video
+    from edge_agent.avi import MjpegAviWriter
+
+    monkeypatch.setattr(video, "MAX_QUEUED_BYTES", 3 * 48 * 64 * 3)  # three scripted frames
+    real_write = MjpegAviWriter.write
+    monkeypatch.setattr(MjpegAviWriter, "write",
+                        lambda self, image: (time.sleep(0.03), real_write(self, image)))
+    start = time.monotonic_ns() + int(0.2e9)
+    cfg = make_config(tmp_path, host, go_s=[0.3], n_frames=150, start_ns=start, duration=0.8)
+    rec = Recorder(cfg, host, go_schedule_ns=[start + int(0.3e9)])
+    (result,) = rec.run()
+    assert result.status == "complete"
+    with Store(cfg.store_path) as store:
+        (trial,) = store.trials(rec.session.id)
+        frames = store.frames(trial["id"])
+    assert len(frames) == trial["n_frames"] > 80  # every frame of the span is stored
+    rows = [tuple(map(int, line.split(","))) for line in
+            (cfg.store_path.parent / trial["timestamps_path"]).read_text().splitlines()[1:]]
+    left_out = len(frames) - len(rows)
+    assert left_out > 20
+    assert f"{left_out} frames left out of the video" in trial["end_reason"]
+    # the CSV numbers the video's frames; each stamp finds the frame's row in the database
+    assert [frame for frame, _ in rows] == list(range(len(rows)))
+    assert {t for _, t in rows} < {f["t_ns"] for f in frames}
 
 
 def slow_detector_recording(tmp_path, host, *, delay_s, n_frames, on_tick=None, **kwargs):

@@ -87,7 +87,7 @@ def test_video_sink_reports_an_existing_file_and_leaves_it(tmp_path, existing):
     (tmp_path / existing).write_text("another recording")
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.timestamps.csv", 50.0)
     for i, f in enumerate(frames(3)):
-        sink.write(f, i, i)
+        sink.write(f, i)
     sink.close()
     assert sink.error == f"{tmp_path / existing}: already exists, not overwritten"
     assert (tmp_path / existing).read_text() == "another recording"
@@ -96,7 +96,7 @@ def test_video_sink_reports_an_existing_file_and_leaves_it(tmp_path, existing):
 def test_video_sink_writes_video_and_timestamps(tmp_path):
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.timestamps.csv", 50.0)
     for i, f in enumerate(frames(10)):
-        sink.write(f, i, 1_000_000 * i)
+        sink.write(f, 1_000_000 * i)
     sink.close()
     assert sink.error is None
     assert (tmp_path / "t.timestamps.csv").read_text().splitlines()[:3] == ["frame,t_ns", "0,0", "1,1000000"]
@@ -105,9 +105,9 @@ def test_video_sink_writes_video_and_timestamps(tmp_path):
 
 def test_video_sink_reports_a_size_change_without_blocking(tmp_path):
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
-    sink.write(frames(1)[0], 0, 0)
-    sink.write(np.zeros((10, 10, 3), np.uint8), 1, 1)
-    sink.write(frames(1)[0], 2, 2)
+    sink.write(frames(1)[0], 0)
+    sink.write(np.zeros((10, 10, 3), np.uint8), 1)
+    sink.write(frames(1)[0], 2)
     sink.close()
     assert "frame is 10x10" in sink.error
 
@@ -120,7 +120,7 @@ def test_an_avi_stops_cleanly_at_its_4_gib_limit(tmp_path, monkeypatch):
     monkeypatch.setattr(avi, "MAX_FILE_BYTES", 4096 + 6 * (one + 40))  # room for a few frames
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
     for i, f in enumerate(frames(20)):
-        sink.write(f, i, i)
+        sink.write(f, i)
     sink.close()
     assert "4 GiB limit of an AVI file" in sink.error
     stored, _ = read_all(tmp_path / "t.avi")
@@ -139,8 +139,45 @@ def test_a_lagging_encoder_still_syncs_the_header_and_timestamps(tmp_path, monke
                         lambda self, image: (time.sleep(0.02), real_write(self, image)))
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
     for i, f in enumerate(frames(40)):
-        sink.write(f, i, i)  # queued at once: the queue is empty only at the very end
+        sink.write(f, i)  # queued at once: the queue is empty only at the very end
     time.sleep(0.4)
     assert len((tmp_path / "t.csv").read_text().splitlines()) > 5
     assert header_claims(tmp_path / "t.avi")[0]["avih_frames"] > 5
     sink.close()
+
+
+def test_frames_past_the_queue_bound_are_left_out_and_the_video_holds_what_it_lists(
+        tmp_path, monkeypatch):
+    """Unbounded, an encoder slower than the camera kept every frame of the trial in memory."""
+    from edge_agent import video
+
+    batch = frames(40)
+    monkeypatch.setattr(video, "MAX_QUEUED_BYTES", 5 * batch[0].nbytes)
+    real_write = MjpegAviWriter.write
+    monkeypatch.setattr(MjpegAviWriter, "write",
+                        lambda self, image: (time.sleep(0.01), real_write(self, image)))
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
+    for i, f in enumerate(batch):
+        sink.write(f, 1000 * i)
+        assert sink._queued_bytes <= video.MAX_QUEUED_BYTES
+    sink.close()
+    assert sink.error is None
+    assert 30 <= sink.n_left_out < 40
+    rows = [tuple(map(int, line.split(","))) for line in
+            (tmp_path / "t.csv").read_text().splitlines()[1:]]
+    assert [frame for frame, _ in rows] == list(range(40 - sink.n_left_out))  # the video's own
+    stored, _ = read_all(tmp_path / "t.avi")
+    assert len(stored) == len(rows)
+    for k, (_, t_ns) in enumerate(rows):  # each row's stamp is that of the frame it holds
+        diffs = [np.abs(stored[k].astype(int) - f).mean() for f in batch]
+        assert int(np.argmin(diffs)) == t_ns // 1000
+
+
+def test_a_failed_video_keeps_taking_frames_without_holding_them(tmp_path):
+    (tmp_path / "t.avi").write_bytes(b"another recording's")
+    sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
+    for i, f in enumerate(frames(20)):
+        sink.write(f, i)
+    sink.close()
+    assert "already exists" in sink.error
+    assert sink._queued_bytes == 0 and sink.n_left_out == 0
