@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import os
 import signal
 import threading
 from contextlib import contextmanager
@@ -19,7 +18,7 @@ from .cli import (apply_config_log_level, check_output, check_outputs_differ, cl
                   fail_runtime, fail_usage, get_host, store_errors)
 from .config import Config, ConfigError
 from .export import session_export
-from .plugins import PluginHost, PluginUnavailable
+from .plugins import PluginHost, PluginUnavailable, call_plugin
 from .recorder import Recorder, RecorderError, TrialResult
 from .store import Store
 from .systemd import Notifier
@@ -204,8 +203,8 @@ def process(video: Path, detector: str, estimator: str, calibration: Path | None
                 break
             if frame is None:
                 fail_runtime(f"{video}: no frame within 5 s")
-            kps = det.detect(frame)
-            pts = est.estimate(kps, frame)
+            kps = call_plugin("detector", detector, det.detect, frame)
+            pts = call_plugin("estimator", estimator, est.estimate, kps, frame)
             t_s = frame.t_ns / 1e9
             for k in kps.points.values():
                 kp_rows.append([frame.seq, f"{t_s:.6f}", canonical_name(k.name), f"{k.u_px:.3f}",

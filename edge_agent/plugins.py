@@ -147,6 +147,18 @@ class PluginUnavailable(Exception):
     pass
 
 
+def call_plugin(kind: str, name: str, call: Callable[..., Any], *args: Any) -> Any:
+    """`call(*args)`, where anything a plugin raises but `PluginError` becomes one naming the
+    plugin and the error: a careless third-party plugin's ValueError ends a command with one
+    line, not a traceback, wherever the core calls it."""
+    try:
+        return call(*args)
+    except PluginError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any error of a third-party plugin
+        raise PluginError(f"{kind} {name!r} failed: {type(exc).__name__}: {exc}") from exc
+
+
 class StrictPluginError(Exception):
     pass
 

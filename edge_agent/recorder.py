@@ -45,7 +45,7 @@ import numpy as np
 from . import kinematics as kin
 from . import source_health, video
 from .config import Config
-from .plugins import PluginHost, Provider
+from .plugins import PluginHost, Provider, call_plugin
 from .store import Writer
 from .store import store as st
 from .types import (CLINICAL_POINTS, ClockPair, DeviceLost, Event, Frame, Keypoints2D,
@@ -615,16 +615,8 @@ class Recorder:
             trial.points[name].append([p.x_mm, p.y_mm, p.z_mm] if p else [np.nan] * 3)
 
     def _plugin_call(self, kind: str, call: Callable[..., Any], *args: Any) -> Any:
-        """A detector or estimator raising anything is that plugin failing: the recording
-        ends with one line naming the plugin and the error (and the trial says it), not a
-        traceback."""
-        try:
-            return call(*args)
-        except PluginError:
-            raise
-        except Exception as exc:  # noqa: BLE001 - any error of a third-party plugin
-            name = getattr(self.config, kind).plugin
-            raise PluginError(f"{kind} {name!r} failed: {type(exc).__name__}: {exc}") from exc
+        """The recording ends with the plugin named (and the trial says it), not a traceback."""
+        return call_plugin(kind, getattr(self.config, kind).plugin, call, *args)
 
     def _finish(self, status: str, end_t_ns: int, reason: str | None) -> None:
         trial = self.trial

@@ -146,3 +146,25 @@ def test_a_calibration_for_another_image_size_is_bad_input(tmp_path):
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "the calibration is for 1280×720 images" in lines[0], res.stderr
+
+
+def test_a_detector_raising_any_error_is_named_in_one_line(marker_video, tmp_path, monkeypatch):
+    """The recorder named it; `process` called the plugin bare and gave a traceback."""
+    from click.testing import CliRunner
+
+    import edge_agent.cli_record  # noqa: F401 - registers the commands
+    from edge_agent.cli import cli
+    from edge_agent_plugins import color_markers
+
+    def broken(self, frame):
+        raise ValueError("operands could not be broadcast")
+
+    monkeypatch.setattr(color_markers.ColorMarkers, "detect", broken)
+    tmp, _, _ = marker_video
+    res = CliRunner().invoke(cli, ["process", str(tmp / "trial.avi"), "--detector",
+                                   "color-markers", "--estimator", "marker-depth",
+                                   "--calibration", str(tmp / "cam.json"),
+                                   "--out", str(tmp_path / "t.csv")])
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert res.exit_code in (1, 2) and len(lines) == 1, res.output
+    assert "detector 'color-markers' failed: ValueError: operands could not be broadcast" in lines[0]
