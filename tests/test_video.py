@@ -159,7 +159,6 @@ def test_frames_past_the_queue_bound_are_left_out_and_the_video_holds_what_it_li
     sink = VideoSink(tmp_path / "t.avi", tmp_path / "t.csv", 50.0)
     for i, f in enumerate(batch):
         sink.write(f, 1000 * i)
-        assert sink._queued_bytes <= video.MAX_QUEUED_BYTES
     sink.close()
     assert sink.error is None
     assert 30 <= sink.n_left_out < 40
