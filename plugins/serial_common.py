@@ -21,10 +21,15 @@ import time
 from collections import Counter
 from typing import Any
 
-from edge_agent.clock import MAX_DRIFT_PPM, ClockFit, Unwrapper, Verdict
+from edge_agent.clock import ClockFit, Unwrapper, Verdict
 from edge_agent.plugins import Option
 from edge_agent.types import ClockPair, DeviceLost, Event, PluginContext, PluginError
 
+#: How far off its configured rate a counter must be for `clock_rate`: 1 %. A crystal is within
+#: 100 ppm, but the fit is judged when it is first ready, four one-second bins old, and its drift
+#: then reads up to a few thousand ppm when replies are slow (an Aurora polled over 9600 baud);
+#: a wrong rate option is off by tens of percent (a Patriot's 60 Hz set as 240 Hz: -75 %).
+RATE_FAULT_PPM = 10_000.0
 #: How long one read may block, so the thread notices `close()` promptly.
 READ_TIMEOUT_S = 0.05
 
@@ -140,7 +145,7 @@ class DeviceClock:
         if self._rate_checked or not self.fit.ready:
             return
         self._rate_checked = True
-        if abs(self.fit.drift_ppm) > MAX_DRIFT_PPM:
+        if abs(self.fit.drift_ppm) > RATE_FAULT_PPM:
             configured = 1e9 / self.fit.nominal
             measured = configured * (1 + self.fit.drift_ppm * 1e-6)
             self.device.fault("clock_rate", f"the device counts {measured:.4g} per second, not "

@@ -268,3 +268,12 @@ def test_a_tracker_counting_at_another_rate_than_configured_is_a_fault(host):
     fed_right = Fed(host)
     fed_right.frames(range(240 * 12))
     assert "clock_rate" not in fed_right.dev.stats
+
+
+def test_a_young_fits_drift_is_no_rate_fault(host):
+    """Judged against the 1000 ppm plausibility bound, a right rate option was called wrong
+    whenever the four-second fit read a few thousand ppm (slow replies)."""
+    fed = Fed(host)
+    fed.rate_hz = 240.0 * 1.005  # 5000 ppm: far beyond any crystal, far short of a wrong option
+    fed.frames(range(240 * 12))
+    assert "clock_rate" not in fed.dev.stats
