@@ -357,14 +357,20 @@ class NdiAurora(SerialDevice):
             return
         base = max(frames)
         newest = self.clock.unwrap(base, bound_ns)
-        if newest <= self._newest:
+        if newest <= self._newest and self.clock.plausible(newest, bound_ns):
             self._stats["repeated_replies"] += 1  # polled faster than the frame rate: expected
             return
-        if self._newest >= 0 and newest > self._newest + 1:
+        # a new frame, or one the clock rules out: the clock judges it, and may find that the
+        # frame before was the bad one and start over from this one (as the Liberty does)
+        verdict = self.clock.read(newest, bound_ns)
+        if verdict == "rejected":
+            return
+        if verdict == "restarted":
+            self._last_frame.clear()
+        elif self._newest >= 0 and newest > self._newest + 1:
             self.fault("missed_frames", f"{self._newest} -> {newest}", n=newest - self._newest - 1)
         self._newest = newest
         self._stats["frames"] += 1
-        self.clock.read(newest, bound_ns)
         for handle, status, transform, port_status, frame in handles:
             if frame is None:
                 continue

@@ -222,3 +222,17 @@ def test_a_byte_lost_from_one_reply_costs_a_few_frames_not_a_second(host):
     assert dev.stats.get("truncated_reply", 0) + dev.stats.get("crc_error", 0) >= 1
     frames = sorted({s.frame for s in sink.samples})
     assert max(b - a for a, b in zip(frames, frames[1:])) <= 8  # 40 Hz: at most 0.2 s lost
+
+
+def test_one_implausible_frame_number_is_dropped_and_tracking_goes_on(host):
+    """A frame number with one bit flipped was faulted, yet became the newest frame: every
+    reply after it was dropped as a repeat."""
+    sink = Sink()
+    dev = make_aurora(host, "/dev/null", sink, sensors={"0A": "wrist"})
+    pose = (1.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 0.1)
+    t0_ns = 10**12
+    for f in range(400):
+        frame = f ^ (1 << 20) if f == 200 else f
+        dev._samples([(0x0A, 1, pose, 0, frame)], t0_ns + f * 25_000_000 + 1_000_000)
+    assert dev.stats["implausible_counter"] == 1
+    assert [s.frame for s in sink.samples] == [f for f in range(400) if f != 200]
