@@ -127,6 +127,14 @@ def parse_bx(body: bytes) -> tuple[list[tuple[int, int, tuple | None, int | None
     return out, system_status
 
 
+def _port_handle(key: str) -> str:
+    """"a" and "0A" are handle 0x0A, as the replies print it."""
+    number = int(key, 16)
+    if not 1 <= number <= 0xFF:
+        raise ValueError(key)
+    return f"{number:02X}"
+
+
 class NdiAurora(SerialDevice):
     plugin_name = "ndi-aurora"
 
@@ -135,7 +143,8 @@ class NdiAurora(SerialDevice):
         if self.baudrate not in COMM_CODES:
             raise PluginError(f"{self.source}: baudrate {self.baudrate} is not one the Aurora "
                               f"offers ({', '.join(map(str, sorted(COMM_CODES)))})")
-        self.sensors = sensor_map(options["sensors"], self.source, key=str.upper)
+        self.sensors = sensor_map(options["sensors"], self.source, key=_port_handle,
+                                  key_kind="a port handle from 01 to FF in hex, such as \"0A\"")
         self.frame_rate_hz: float = options["frame_rate_hz"]
         self.poll_interval_s: float = options["poll_interval_s"]
         self.reply_timeout_s: float = options["reply_timeout_s"]

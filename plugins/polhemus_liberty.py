@@ -37,7 +37,7 @@ from typing import Any
 
 from edge_agent.hookspecs import hookimpl
 from edge_agent.plugins import Option
-from edge_agent.types import DeviceLost, PluginContext, PluginError, TrackerSample
+from edge_agent.types import DeviceLost, PluginContext, TrackerSample
 
 from .sensor_names import sensor_map
 from .serial_common import (DeviceClock, ProtocolError, SerialDevice,
@@ -196,19 +196,21 @@ class LibertyParser:
             self._reads.popleft()
 
 
+def _station(key: str) -> str:
+    """"01" is station 1, as the records number it."""
+    number = int(key)
+    if not 1 <= number <= 16:
+        raise ValueError(key)
+    return str(number)
+
+
 class PolhemusLiberty(SerialDevice):
     plugin_name = "polhemus-liberty"
 
     def __init__(self, options: dict[str, Any], ctx: PluginContext) -> None:
         super().__init__(options, ctx)
-        try:  # "01" is station 1, as the records number it
-            self.sensors = sensor_map(options["sensors"], self.source,
-                                      key=lambda k: str(int(k)))
-        except ValueError:
-            raise PluginError(f"{self.source}: sensors keys must be station numbers such as "
-                              f"\"1\", got {sorted(map(str, options['sensors']))}") from None
-        if any(not 1 <= int(s) <= 16 for s in self.sensors):
-            raise PluginError(f"{self.source}: station numbers run from 1 to 16")
+        self.sensors = sensor_map(options["sensors"], self.source, key=_station,
+                                  key_kind="a station number from 1 to 16, such as \"1\"")
         self.frame_rate_hz: float = options["frame_rate_hz"]
         needed = self.frame_rate_hz * len(self.sensors or [1]) * (HEADER + BODY.size) * 10
         if needed > self.baudrate:

@@ -236,3 +236,12 @@ def test_one_implausible_frame_number_is_dropped_and_tracking_goes_on(host):
         dev._samples([(0x0A, 1, pose, 0, frame)], t0_ns + f * 25_000_000 + 1_000_000)
     assert dev.stats["implausible_counter"] == 1
     assert [s.frame for s in sink.samples] == [f for f in range(400) if f != 200]
+
+
+def test_sensor_keys_are_port_handles_in_hex(host):
+    """"a" passed and never matched handle 0A; "zz" passed and matched nothing."""
+    dev = make_aurora(host, "/dev/null", Sink(), sensors={"a": "wrist", "0B": "thumb_tip"})
+    assert dev.sensors == {"0A": "wrist", "0B": "thumb_tip"}
+    for bad in ("zz", "100", "0"):
+        with pytest.raises(PluginError, match=f"sensors key '{bad}' is not a port handle"):
+            make_aurora(host, "/dev/null", Sink(), sensors={bad: "wrist"})

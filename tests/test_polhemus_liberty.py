@@ -237,8 +237,11 @@ def test_silent_port_fails_at_start(host, monkeypatch):
 
 
 def test_sensor_keys_must_be_stations(host):
-    with pytest.raises(PluginError, match="station numbers"):
-        make_liberty(host, "/dev/null", Sink(), sensors={"0A": "wrist"})
+    for bad in ("0A", "17", "0"):
+        with pytest.raises(PluginError, match=f"sensors key '{bad}' is not a station number"):
+            make_liberty(host, "/dev/null", Sink(), sensors={bad: "wrist"})
+    with pytest.raises(PluginError, match="'01' names sensor 1 again"):
+        make_liberty(host, "/dev/null", Sink(), sensors={"1": "wrist", "01": "thumb_tip"})
 
 
 def test_sensor_names_must_be_keypoints_and_keys_may_be_padded(host):
