@@ -13,8 +13,9 @@ onnxruntime session whose threads are ours to set. Two intra-op threads by defau
 one-core machine): on the 2-core clinic box they cut a tracked frame from about 5 to 3.5 ms.
 They do not fight the recorder over the cores because the pool's workers stop spinning the
 moment a run returns (`session.force_spinning_stop`): spinning on, the idle pool of one session
-held a core through the other's run and through the wait for the next frame (palm detection
-on every frame took 21 ms instead of 13, and a recording 14 ms more CPU per frame). The recorder
+held a core through the other's run and through the wait for the next frame (measured with
+that entry taken out of `session_options`: palm detection on every frame took 21 ms at 2 threads
+instead of 13 at 1, and a recording 14 ms more CPU per frame). The recorder
 does its part: the trial video is encoded after detection, and the store's writer runs nicer.
 `benchmarks/bench_detectors.py --threads 1,2` and `benchmarks/bench_hands_recorder.py` measure
 both settings.
