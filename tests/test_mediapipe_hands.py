@@ -86,11 +86,12 @@ def test_a_hand_side_needs_both_hands_looked_for(provider):
         mph.MediaPipeHands({**provider.defaults(), "hand": "left"}, None)
 
 
-def test_options_are_bounded_as_onnx_hands_are(provider):
-    assert (provider.options["min_tracking_confidence"].problem("min_tracking_confidence", -0.1)
-            == "min_tracking_confidence must be at least 0 and at most 1, not -0.1")
-    assert provider.options["max_hands"].problem("max_hands", 0) == \
-        "max_hands must be at least 1, not 0"
+def test_options_are_the_shared_ones_with_their_bounds(provider):
+    """The bounds themselves are tested once, in test_onnx_hands.py."""
+    from edge_agent_plugins import hand_common
+
+    assert provider.options == hand_common.OPTIONS
+    assert all(provider.options[k] is o for k, o in hand_common.OPTIONS.items())
 
 
 def test_model_and_hand_are_enumerated_options(provider):

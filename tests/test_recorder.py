@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 from fakeplugins import ScriptedHand
+from serial_sink import wait_for
 
 from edge_agent import kinematics as kin
 
@@ -518,10 +519,7 @@ def test_a_second_recorder_on_one_database_is_refused_and_leaves_the_first_alone
     runner = threading.Thread(target=first.run)
     runner.start()
     try:
-        deadline = time.monotonic() + 10
-        while first.trial is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert first.trial is not None
+        assert wait_for(lambda: first.trial is not None, 10)
         with pytest.raises(recorder_mod.RecorderError, match="another recorder .* is recording"):
             Recorder(cfg, host).run()
         with Store(cfg.store_path) as store:

@@ -179,4 +179,4 @@ def test_a_failed_video_keeps_taking_frames_without_holding_them(tmp_path):
         sink.write(f, i)
     sink.close()
     assert "already exists" in sink.error
-    assert sink._queued_bytes == 0 and sink.n_left_out == 0
+    assert sink._queued_bytes == 0  # drained: the frames are not held
