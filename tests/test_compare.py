@@ -37,6 +37,12 @@ def write_cam(path, aperture_bias_mm=0.0, noise_mm=0.0, seed=0):
 
 
 
+def write_inputs(tmp_path, em_offset_s=0.0):
+    """The cam.csv and em.csv `run_compare` reads: one reach, EM `em_offset_s` late."""
+    write_cam(tmp_path / "cam.csv")
+    write_em(tmp_path / "em.csv", em_offset_s)
+
+
 def run_compare(tmp_path, *args, out="r.json"):
     """`compare` on the cam.csv and em.csv in `tmp_path`, into `out` there."""
     return CliRunner().invoke(cli, ["compare", "--camera", tmp_path / "cam.csv", "--em",
@@ -86,8 +92,7 @@ def test_malformed_em_csv_names_the_line(tmp_path):
 ])
 def test_non_finite_numbers_are_named_not_dropped(tmp_path, which, line, message):
     """A nan time dropped the whole aperture comparison (or was a traceback) with exit 0."""
-    write_cam(tmp_path / "cam.csv")
-    write_em(tmp_path / "em.csv", 0.0)
+    write_inputs(tmp_path)
     path = tmp_path / f"{which}.csv"
     lines = path.read_text().splitlines()
     if which == "cam":
@@ -107,16 +112,14 @@ def test_non_finite_numbers_are_named_not_dropped(tmp_path, which, line, message
     ("100", "do not overlap at offset 100 s"),
 ])
 def test_an_offset_that_compares_nothing_is_bad_usage(tmp_path, offset, message):
-    write_cam(tmp_path / "cam.csv")
-    write_em(tmp_path / "em.csv", 0.0)
+    write_inputs(tmp_path)
     res = run_compare(tmp_path, "--offset-s", offset)
     assert res.exit_code == 2 and message in res.output, res.output
     assert not (tmp_path / "r.json").exists()
 
 
 def test_an_offset_beyond_the_search_is_not_reported_as_found(tmp_path):
-    write_cam(tmp_path / "cam.csv")
-    write_em(tmp_path / "em.csv", offset_s=0.8)
+    write_inputs(tmp_path, em_offset_s=0.8)
     res = run_compare(tmp_path)
     assert res.exit_code == 2 and "edge of the ±0.5 s search" in res.output, res.output
     assert "--offset-s" in res.output
@@ -128,8 +131,7 @@ def test_an_offset_beyond_the_search_is_not_reported_as_found(tmp_path):
     (".", "is a directory"),
 ])
 def test_an_output_that_cannot_be_written_or_is_an_input_is_refused(tmp_path, out, message):
-    write_cam(tmp_path / "cam.csv")
-    write_em(tmp_path / "em.csv", 0.0)
+    write_inputs(tmp_path)
     em_before = (tmp_path / "em.csv").read_bytes()
     res = run_compare(tmp_path, out=out)
     assert res.exit_code == 2 and message in res.output, res.output
@@ -137,8 +139,7 @@ def test_an_output_that_cannot_be_written_or_is_an_input_is_refused(tmp_path, ou
 
 
 def test_csvs_from_a_spreadsheet_are_read_and_other_encodings_named(tmp_path):
-    write_cam(tmp_path / "cam.csv")
-    write_em(tmp_path / "em.csv", 0.0)
+    write_inputs(tmp_path)
     em = tmp_path / "em.csv"
     em.write_bytes(b"\xef\xbb\xbf" + em.read_bytes())  # the byte-order mark Excel writes
     res = run_compare(tmp_path, "--offset-s", "0")
