@@ -72,11 +72,14 @@ class TimedDetector:
 
     inner_factory = None
     latencies_ms: list[float] = []
+    cpu_at_first_frame_s: float | None = None  # so the CPU per frame leaves out loading models
 
     def __init__(self, options, ctx) -> None:
         self.inner = self.inner_factory(options, ctx)
 
     def detect(self, frame):
+        if TimedDetector.cpu_at_first_frame_s is None:
+            TimedDetector.cpu_at_first_frame_s = time.process_time()
         t0 = time.perf_counter_ns()
         out = self.inner.detect(frame)
         self.latencies_ms.append((time.perf_counter_ns() - t0) / 1e6)
@@ -111,6 +114,7 @@ def in_recorder(host, workdir: Path, calibration: Path, threads: int, n_frames: 
     PacedClip.n_frames = n_frames
     PacedClip.start_ns = time.monotonic_ns() + int(1.5e9)  # the camera starts once the agent is up
     TimedDetector.latencies_ms = []
+    TimedDetector.cpu_at_first_frame_s = None
     cfg = config_mod.parse({
         "store": {"path": str(workdir / f"{label}.db")},
         "source": {"plugin": "paced-hand-clip"},
@@ -120,9 +124,8 @@ def in_recorder(host, workdir: Path, calibration: Path, threads: int, n_frames: 
                     "pre_roll_s": 0.0},
     }, host, base_dir=workdir)
     recorder = Recorder(cfg, host, go_schedule_ns=[PacedClip.start_ns])
-    cpu0 = time.process_time()
     result = recorder.run()[0]
-    cpu_s = time.process_time() - cpu0
+    cpu_s = time.process_time() - TimedDetector.cpu_at_first_frame_s
     return {"ms": TimedDetector.latencies_ms[WARM_UP_FRAMES:], "stored": result.n_frames,
             "gaps": result.n_dropped, "cpu_ms": cpu_s * 1e3 / max(1, result.n_frames)}
 
